@@ -97,7 +97,7 @@ class CirclesEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         n = self.batch_size[0]
-        if tensordict is not None and "_reset" in tensordict.keys()  # noqa: SIM118:
+        if tensordict is not None and "_reset" in tensordict.keys():  # noqa: SIM118
             mask = tensordict.get("_reset").reshape(n)
         else:
             mask = torch.ones(n, dtype=torch.bool, device=self.device)

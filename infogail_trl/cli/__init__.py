@@ -1,1 +1,1 @@
-"""cli."""
+"""Command-line entry points: infogail-train, infogail-eval, infogail-record, infogail-demos."""

@@ -1,1 +1,19 @@
-"""transforms."""
+"""TorchRL transforms of InfoGAIL: latent code, ResNet features, critic and posterior rewards."""
+
+from infogail_trl.transforms.critic_reward import CONVENTIONS, CriticReward, critic_reward
+from infogail_trl.transforms.latent_code import PRIORS, LatentCode
+from infogail_trl.transforms.posterior_reward import PosteriorReward
+from infogail_trl.transforms.resnet_features import ResNetFeatures, ResNetWeightsError
+from infogail_trl.transforms.reward_augmentation import RewardAugmentation
+
+__all__ = [
+    "CONVENTIONS",
+    "PRIORS",
+    "CriticReward",
+    "LatentCode",
+    "PosteriorReward",
+    "ResNetFeatures",
+    "ResNetWeightsError",
+    "RewardAugmentation",
+    "critic_reward",
+]

@@ -1,0 +1,45 @@
+# infogail-trl: top-level hydra config. `infogail-train experiment=circles` picks a preset;
+# any field can be overridden on the command line (e.g. trainer.iterations=50 seed=3).
+defaults:
+  - env: circles
+  - algo: infogail
+  - policy_opt: trpo
+  - _self_
+  - experiment: null
+
+name: ${env.name}_${algo.name}
+seed: 0
+# intra-op threads of torch; 1 is fastest for the small circles networks on a 2-core machine
+threads: 1
+# root for relative data paths (demos); defaults to the directory the command was run from
+data_root: ${hydra:runtime.cwd}
+
+latent:
+  dim: 3
+  prior: categorical   # categorical | uniform | gaussian
+  probs: null
+
+model:
+  hidden: [128, 128]
+  critic_hidden: [128, 128]
+  posterior_hidden: [128, 128]
+  activation: tanh
+  log_std: -1.5
+  learn_std: false
+  bounded: false
+
+eval:
+  episodes_per_code: 10
+  rollouts_during_training: false
+
+logger:
+  backend: csv   # csv | tensorboard | none
+
+hydra:
+  run:
+    dir: outputs/${name}/seed${seed}_${now:%Y%m%d-%H%M%S}
+  sweep:
+    dir: multirun/${now:%Y%m%d-%H%M%S}
+    subdir: ${name}_seed${seed}
+  job:
+    chdir: false

@@ -1,0 +1,5 @@
+# @package _global_
+# Behaviour cloning baseline on circles.
+defaults:
+  - override /env: circles
+  - override /algo: bc

@@ -1,0 +1,12 @@
+# @package trainer
+# TRPO as in the authors' code: max KL 0.01, CG damping 0.1, 10 CG iterations, 10 backtracks.
+policy_optimizer: trpo
+gamma: 0.95
+gae_lambda: 0.97
+max_kl: 0.01
+cg_damping: 0.1
+cg_iters: 10
+line_search_steps: 10
+value_lr: 1.0e-3
+value_epochs: 5
+value_minibatch: 512

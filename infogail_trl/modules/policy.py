@@ -1,0 +1,110 @@
+"""The policy pi(a | s, c): a Gaussian with fixed or learned std, optionally tanh-bounded."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import ProbabilisticActor
+from torchrl.modules.distributions import IndependentNormal, TanhNormal
+
+from infogail_trl.modules.networks import StateBody
+
+__all__ = ["GaussianPolicyNet", "make_policy"]
+
+
+class GaussianPolicyNet(nn.Module):
+    """``(state, [aux], code) -> (loc, scale)`` with a state-independent std.
+
+    ``learn_std=False`` keeps the std fixed at ``exp(log_std)`` (the paper: H(pi) is constant).
+    """
+
+    def __init__(
+        self, body: StateBody, *, action_dim: int, log_std: float | Sequence[float], learn_std: bool
+    ) -> None:
+        super().__init__()
+        self.body = body
+        log_std = torch.as_tensor(log_std, dtype=torch.float32).expand(action_dim).clone()
+        if learn_std:
+            self.log_std = nn.Parameter(log_std)
+        else:
+            self.register_buffer("log_std", log_std)
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc = self.body(*inputs)
+        return loc, self.log_std.exp().expand_as(loc)
+
+
+def make_policy(
+    *,
+    observation_dim: int | None = None,
+    observation_shape: Sequence[int] | None = None,
+    action_dim: int,
+    latent_dim: int,
+    aux_dim: int = 0,
+    observation_key: NestedKey = "observation",
+    aux_key: NestedKey = "aux",
+    latent_key: NestedKey = "latent",
+    hidden: Sequence[int] = (128, 128),
+    activation: str = "tanh",
+    log_std: float | Sequence[float] = -1.0,
+    learn_std: bool = False,
+    bounded: bool = False,
+    low: float = -1.0,
+    high: float = 1.0,
+    conv_channels: Sequence[int] = (256, 256),
+    conv_strides: Sequence[int] = (1, 2),
+) -> ProbabilisticActor:
+    """Build pi(a | s, c) as a torchrl ``ProbabilisticActor`` writing loc, scale, action, log-prob.
+
+    Vector states: ``observation_dim``; image or feature-map states: ``observation_shape``
+    ``(C, H, W)`` with an optional ``aux_dim`` vector (the authors' conv 256-256 layout).
+    ``bounded=True`` squashes actions into ``[low, high]`` with a TanhNormal.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from infogail_trl.modules import make_policy
+        >>> pi = make_policy(observation_dim=10, action_dim=2, latent_dim=3)
+        >>> td = pi(TensorDict(observation=torch.zeros(5, 10), latent=torch.eye(3)[[0] * 5],
+        ...                    batch_size=[5]))
+        >>> td["action"].shape, td["action_log_prob"].shape
+        (torch.Size([5, 2]), torch.Size([5]))
+    """
+    state_shape = _state_shape(observation_dim, observation_shape)
+    extra = ([aux_dim] if aux_dim else []) + [latent_dim]
+    body = StateBody(
+        state_shape=state_shape,
+        extra_dims=extra,
+        out_dim=action_dim,
+        hidden=hidden,
+        activation=activation,
+        conv_channels=conv_channels,
+        conv_strides=conv_strides,
+    )
+    in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [latent_key]
+    net = TensorDictModule(
+        GaussianPolicyNet(body, action_dim=action_dim, log_std=log_std, learn_std=learn_std),
+        in_keys=in_keys,
+        out_keys=["loc", "scale"],
+    )
+    if bounded:
+        dist_class, dist_kwargs = TanhNormal, {"low": low, "high": high, "upscale": 1.0}
+    else:
+        dist_class, dist_kwargs = IndependentNormal, {"upscale": 1.0}
+    return ProbabilisticActor(
+        net,
+        in_keys=["loc", "scale"],
+        distribution_class=dist_class,
+        distribution_kwargs=dist_kwargs,
+        return_log_prob=True,
+    )
+
+
+def _state_shape(dim: int | None, shape: Sequence[int] | None) -> tuple[int, ...]:
+    if (dim is None) == (shape is None):
+        raise ValueError("give exactly one of observation_dim (vector) or observation_shape")
+    return (int(dim),) if dim is not None else tuple(int(s) for s in shape)

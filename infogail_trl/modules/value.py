@@ -1,0 +1,52 @@
+"""The value function V(s, c), the baseline of the policy step."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.modules import ValueOperator
+
+from infogail_trl.modules.networks import StateBody
+from infogail_trl.modules.policy import _state_shape
+
+__all__ = ["make_value"]
+
+
+def make_value(
+    *,
+    observation_dim: int | None = None,
+    observation_shape: Sequence[int] | None = None,
+    latent_dim: int,
+    aux_dim: int = 0,
+    observation_key: NestedKey = "observation",
+    aux_key: NestedKey = "aux",
+    latent_key: NestedKey = "latent",
+    hidden: Sequence[int] = (128, 128),
+    activation: str = "tanh",
+    conv_channels: Sequence[int] = (256, 256),
+    conv_strides: Sequence[int] = (1, 2),
+) -> TensorDictModule:
+    """Build V(s, c) as a torchrl ``ValueOperator`` writing ``state_value``.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from infogail_trl.modules import make_value
+        >>> v = make_value(observation_dim=10, latent_dim=3)
+        >>> v(TensorDict(observation=torch.zeros(4, 10), latent=torch.zeros(4, 3),
+        ...              batch_size=[4]))["state_value"].shape
+        torch.Size([4, 1])
+    """
+    body = StateBody(
+        state_shape=_state_shape(observation_dim, observation_shape),
+        extra_dims=([aux_dim] if aux_dim else []) + [latent_dim],
+        out_dim=1,
+        hidden=hidden,
+        activation=activation,
+        conv_channels=conv_channels,
+        conv_strides=conv_strides,
+    )
+    in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [latent_key]
+    return ValueOperator(body, in_keys=in_keys)

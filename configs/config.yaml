@@ -24,7 +24,10 @@ model:
   critic_hidden: [128, 128]
   posterior_hidden: [128, 128]
   activation: tanh
-  log_std: -1.5
+  # piecewise-linear: a weight-clipped WGAN critic with tanh units collapses to a linear map
+  critic_activation: leaky_relu
+  posterior_activation: tanh
+  log_std: -2.0
   learn_std: false
   bounded: false
 

@@ -59,6 +59,15 @@ def trainer_config(cfg: DictConfig) -> TrainerConfig:
             f"config: unknown trainer option(s) {unknown}; valid options: {sorted(fields)}"
         )
     values["seed"] = int(cfg.get("seed", values.get("seed", 0)))
+    env_cfg = _env_cfg(cfg)
+    whole_episodes = int(env_cfg.n_envs) * int(env_cfg.horizon)
+    if values.get("frames_per_batch") is None:
+        values["frames_per_batch"] = whole_episodes  # one episode per env per iteration
+    elif int(values["frames_per_batch"]) % whole_episodes:
+        raise ValueError(
+            f"config: trainer.frames_per_batch={values['frames_per_batch']} must be a multiple of "
+            f"env.n_envs * env.horizon = {whole_episodes} (whole episodes, codes held per episode)"
+        )
     config = TrainerConfig(**values)
     config.validate()
     return config
@@ -144,7 +153,7 @@ def build_networks(cfg: DictConfig) -> Networks:
             observation_dim=obs_dim,
             action_dim=action_dim,
             hidden=tuple(m.get("critic_hidden", hidden)),
-            activation=act,
+            activation=str(m.get("critic_activation", act)),
         ),
         posterior=make_posterior(
             observation_dim=obs_dim,
@@ -152,7 +161,7 @@ def build_networks(cfg: DictConfig) -> Networks:
             latent_dim=latent_dim,
             discrete=discrete,
             hidden=tuple(m.get("posterior_hidden", hidden)),
-            activation=act,
+            activation=str(m.get("posterior_activation", act)),
         ),
     )
 
@@ -257,9 +266,9 @@ class LoadedRun:
         """A fresh env of the run's config whose latent code is this run's ``latent``."""
         return build_env(self.config, batch_size=batch_size, latent=self.latent)
 
-    def env_factory(self) -> Callable[[int], EnvBase]:
-        """``factory(batch_size)`` for evaluation rollouts (shares :attr:`latent`'s fixed code)."""
-        return env_factory(self.config, self.latent)
+    def env_factory_for(self, latent: LatentCode) -> Callable[[int], EnvBase]:
+        """``factory(batch_size)``: fresh envs holding ``latent`` (for evaluation rollouts)."""
+        return env_factory(self.config, latent)
 
     def expert(self) -> TensorDictBase:
         """The run's expert demonstrations (with their ``mode`` labels, for evaluation)."""

@@ -86,6 +86,7 @@ class TrainerConfig:
     cg_damping: float = 0.1
     cg_iters: int = 10
     line_search_steps: int = 10
+    line_search_ratio: float = 0.8
     ppo_clip: float = 0.2
     ppo_epochs: int = 10
     ppo_minibatch: int = 512
@@ -341,6 +342,7 @@ class InfoGAILTrainer:
             damping=self.config.cg_damping,
             cg_iters=self.config.cg_iters,
             backtracks=self.config.line_search_steps,
+            backtrack_ratio=self.config.line_search_ratio,
         )
         stats.update(self.update_value(flat))
         return stats
@@ -358,7 +360,7 @@ class InfoGAILTrainer:
                 self.value_optim.zero_grad()
                 loss_value.backward()
                 self.value_optim.step()
-        return {"loss_value": float(loss_value)}
+        return {"loss_value": float(loss_value.detach())}
 
     def _ppo_epochs(self, flat: TensorDictBase) -> dict[str, float]:
         c = self.config

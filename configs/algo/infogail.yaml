@@ -1,23 +1,39 @@
 # @package _global_
-# InfoGAIL: WGAN critic (RMSprop, weight clipping) + posterior Q with lambda_info > 0, from BC.
+# InfoGAIL: critic D + posterior Q with lambda_info > 0, policy from BC (paper, Algorithm 2).
+# On circles the GAN critic (BCE, Adam) is the default: measured faster and more reliable here
+# than WGAN + weight clipping, which is `trainer.critic_loss=wgan trainer.critic_lr=5e-5`
+# (the paper's TORCS setting; see README).
 algo:
   name: infogail
 trainer:
-  iterations: 80
+  iterations: 120
+  # generated-sample replay buffer ("RB"); false = InfoGAIL\RB (current batch only)
   replay_buffer: true
   replay_buffer_size: 16384
-  critic_loss: wgan
-  critic_lr: 5.0e-4
+  # critic D: gan | wgan (RMSprop + clipping) | wgan_gp
+  critic_loss: gan
+  critic_lr: 1.0e-3
   critic_clip: 0.01
+  critic_gp_coef: 10.0
   critic_steps: 10
+  critic_warmup_steps: 0
+  critic_warmup_iterations: 0
   critic_batch_size: 512
-  posterior_lr: 1.0e-4
+  # posterior Q(c|s,a)
+  posterior_lr: 5.0e-4
   posterior_steps: 50
   posterior_batch_size: 512
-  lambda_info: 0.5
+  # reward = scale * r(D) + offset + lambda_info * log Q + lambda_env * env_reward
+  lambda_info: 0.3
   lambda_env: 0.0
-  normalize_critic_reward: true
+  critic_reward_scale: 1.0
+  critic_reward_offset: 0.0
+  normalize_critic_reward: false
+  entropy_coef: 0.0
+  # behaviour cloning with random codes (the policy's initialisation)
   bc_epochs: 20
   bc_lr: 1.0e-3
+  bc_batch_size: 512
   eval_every: 10
   checkpoint_every: 10
+  progress_bar: true

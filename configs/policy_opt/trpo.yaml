@@ -7,6 +7,7 @@ max_kl: 0.01
 cg_damping: 0.1
 cg_iters: 10
 line_search_steps: 10
+line_search_ratio: 0.8
 value_lr: 1.0e-3
 value_epochs: 5
 value_minibatch: 512

@@ -11,10 +11,13 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 import zlib
+from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import lz4.frame
 import zstandard
@@ -40,7 +43,33 @@ _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _FOOTER_LEN = 9 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
 _MAX_CHUNK = 1 << 33  # 8 GiB: larger uncompressed sizes are treated as damage
-_ZSTD = zstandard.ZstdDecompressor()
+_PREFETCH_MIN = 1 << 18  # chunks this large (uncompressed) are decoded by worker threads
+_PREFETCH_DEPTH = 4  # chunks decoded ahead of the one being parsed
+
+
+_LOCAL = threading.local()
+
+
+def _zstd() -> zstandard.ZstdDecompressor:
+    """This thread's zstd decompressor (an instance must not be shared across threads)."""
+    decompressor = getattr(_LOCAL, "zstd", None)
+    if decompressor is None:
+        decompressor = _LOCAL.zstd = zstandard.ZstdDecompressor()
+    return decompressor
+
+
+@dataclass
+class _ChunkJob:
+    raw: bytes
+    compression: str
+    usize: int
+    crc: int
+    where: str
+
+
+@dataclass
+class _Raise:
+    error: Exception
 
 
 @dataclass
@@ -60,8 +89,7 @@ class Channel:
     metadata: dict[str, str]
 
 
-@dataclass
-class Message:
+class Message(NamedTuple):
     channel_id: int
     sequence: int
     log_time: int
@@ -82,6 +110,7 @@ class ScanState:
     tail_complete: bool = False  # ends with a footer and the closing magic
     data_end: bool = False  # the DataEnd record was reached
     stop_reason: str | None = None  # why the scan stopped early (truncation), if it did
+    partial_opcode: int | None = None  # opcode of the record the file ends in, if known
     chunks: int = 0
     skipped_chunks: int = 0
     compressions: set[str] = field(default_factory=set)
@@ -214,6 +243,7 @@ class RecordScanner:
         known_channels: called with a channel id; a chunk mentioning an unknown channel is
             always read (it may declare it).
         validate_crcs: check every chunk's CRC-32 of its uncompressed records.
+        workers: threads that decompress big chunks ahead of parsing (0: none).
     """
 
     def __init__(
@@ -224,8 +254,10 @@ class RecordScanner:
         wanted: Callable[[set[int]], bool] | None = None,
         known_channels: Callable[[int], bool] | None = None,
         validate_crcs: bool = True,
+        workers: int = 2,
     ) -> None:
         self.path = path
+        self._workers = workers
         self._f = f
         self._wanted = wanted
         self._known = known_channels
@@ -248,7 +280,50 @@ class RecordScanner:
         self.state.stop_reason = reason
 
     def records(self) -> Iterator[Any]:
-        """Yield Metadata, Schema, Channel and Message records until DataEnd (or the end)."""
+        """Yield Metadata, Schema, Channel and Message records until DataEnd (or the end).
+
+        Large chunks are decompressed and CRC-checked by worker threads (zstd, lz4 and zlib
+        release the GIL) a few chunks ahead of the one being parsed; records, errors and the
+        end of the scan still come in file order.
+        """
+        pending: deque[Any] = deque()
+        pool: ThreadPoolExecutor | None = None
+        try:
+            try:
+                for item in self._top_level():
+                    if (
+                        isinstance(item, _ChunkJob)
+                        and self._workers
+                        and item.usize >= _PREFETCH_MIN
+                    ):
+                        if pool is None:
+                            pool = ThreadPoolExecutor(self._workers, thread_name_prefix="mcap-read")
+                        pending.append(pool.submit(self._decode, item))
+                    else:
+                        pending.append(item)
+                    while len(pending) > _PREFETCH_DEPTH:
+                        yield from self._resolve(pending.popleft())
+            except Exception as err:  # raised once the records before it are out
+                pending.append(_Raise(err))
+            while pending:
+                yield from self._resolve(pending.popleft())
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
+
+    def _resolve(self, item: Any) -> Iterator[Any]:
+        if isinstance(item, Future):
+            data, where = item.result()
+            yield from parse_chunk_records(data, self.path, where)
+        elif isinstance(item, _ChunkJob):
+            yield from parse_chunk_records(self._decode(item)[0], self.path, item.where)
+        elif isinstance(item, _Raise):
+            raise item.error
+        else:
+            yield item
+
+    def _top_level(self) -> Iterator[Any]:
+        """Top-level records in order; chunks as jobs (read, not yet decompressed)."""
         st, path = self.state, self.path
         size = st.size
         if size == 0:
@@ -264,11 +339,13 @@ class RecordScanner:
                 self._stop(f"the file ends at byte {size} without a DataEnd record")
                 return
             if size - pos < 9:
+                st.partial_opcode = self._read(pos, 1)[0]
                 self._stop(f"the file ends inside a record header at byte {pos}")
                 return
             opcode, length = _RECORD.unpack(self._read(pos, 9))
             end = pos + 9 + length
             if end > size:
+                st.partial_opcode = opcode
                 self._stop(
                     f"a record at byte {pos} (opcode {opcode:#04x}) needs {length} bytes but "
                     f"the file ends at byte {size}"
@@ -281,7 +358,9 @@ class RecordScanner:
                     )
                 first = False
             elif opcode == OP_CHUNK:
-                yield from self._chunk(pos, length, end)
+                job = self._chunk(pos, length, end)
+                if job is not None:
+                    yield job
             elif opcode == OP_METADATA:
                 b = _Bytes(self._read(pos + 9, length), 0, length, path, f"metadata at {pos}")
                 yield Metadata(b.string(), b.string_map())
@@ -315,7 +394,7 @@ class RecordScanner:
             pos += 9 + length
         return ids or None
 
-    def _chunk(self, pos: int, length: int, end: int) -> Iterator[Any]:
+    def _chunk(self, pos: int, length: int, end: int) -> _ChunkJob | None:
         path, st = self.path, self.state
         where = f"chunk at byte {pos}"
         if length < 40:
@@ -341,23 +420,26 @@ class RecordScanner:
             known = self._known or (lambda cid: True)
             if ids is not None and all(known(c) for c in ids) and not self._wanted(ids):
                 st.skipped_chunks += 1
-                return
-        raw = self._read(data_at, rlen)
-        data = self._decompress(raw, compression, usize, where)
-        if self._validate and crc != 0:
+                return None
+        if usize > _MAX_CHUNK:
+            raise DemoCorruptError(path, f"{where} claims {usize} uncompressed bytes")
+        return _ChunkJob(self._read(data_at, rlen), compression, usize, crc, where)
+
+    def _decode(self, job: _ChunkJob) -> tuple[bytes, str]:
+        """Decompress and CRC-check a chunk's records (runs in a worker thread for big ones)."""
+        data = self._decompress(job.raw, job.compression, job.usize, job.where)
+        if self._validate and job.crc != 0:
             actual = zlib.crc32(data)
-            if actual != crc:
+            if actual != job.crc:
                 raise DemoCorruptError(
-                    path,
-                    f"CRC mismatch in {where}: stored {crc:#010x}, computed {actual:#010x} "
-                    "(the file is damaged)",
+                    self.path,
+                    f"CRC mismatch in {job.where}: stored {job.crc:#010x}, computed "
+                    f"{actual:#010x} (the file is damaged)",
                 )
-        yield from parse_chunk_records(data, path, where)
+        return data, job.where
 
     def _decompress(self, raw: bytes, compression: str, usize: int, where: str) -> bytes:
         path = self.path
-        if usize > _MAX_CHUNK:
-            raise DemoCorruptError(path, f"{where} claims {usize} uncompressed bytes")
         try:
             if compression == "":
                 data = raw
@@ -367,7 +449,7 @@ class RecordScanner:
                     raise DemoCorruptError(
                         path, f"{where}: zstd frame holds {declared} bytes, chunk says {usize}"
                     )
-                data = _ZSTD.decompress(raw, max_output_size=usize)
+                data = _zstd().decompress(raw, max_output_size=usize)
             elif compression == "lz4":
                 declared = lz4.frame.get_frame_info(raw).get("content_size") or 0
                 if declared not in (0, usize):

@@ -30,10 +30,16 @@ import torch
 from tensordict import TensorDict
 
 from infogail_trl.data import format as fmt
-from infogail_trl.data._scan import Channel, Message, Metadata, RecordScanner, Schema
+from infogail_trl.data._scan import (
+    OP_CHUNK,
+    Channel,
+    Message,
+    Metadata,
+    RecordScanner,
+    Schema,
+)
 from infogail_trl.data.errors import (
     DemoCorruptError,
-    DemoFormatError,
     DemoSchemaError,
     DemoTruncatedError,
     DemoVersionError,
@@ -45,6 +51,7 @@ __all__ = [
     "DemoTruncatedWarning",
     "KeySpec",
     "OnTruncated",
+    "count_demo_steps",
     "demo_info",
     "iter_episodes",
     "load_demos",
@@ -68,11 +75,11 @@ class KeySpec:
     key: tuple[str, ...]
     dtype: str
     shape: tuple[int, ...]
+    nbytes: int = field(init=False, repr=False, compare=False)  # bytes of one step
 
-    @property
-    def nbytes(self) -> int:
-        """Bytes of one step."""
-        return int(np.prod(self.shape, dtype=np.int64)) * self.np_dtype.itemsize
+    def __post_init__(self) -> None:
+        size = int(np.prod(self.shape, dtype=np.int64)) * self.np_dtype.itemsize
+        object.__setattr__(self, "nbytes", size)
 
     @property
     def np_dtype(self) -> np.dtype:
@@ -176,6 +183,10 @@ class _FileReader:
         self.truncation: str | None = None
         self._keys_checked = False
         self._sealed = False
+        self._gather = scope == "data"  # keep payloads (only "data" returns tensors)
+        self._select: Callable[[int, int | None, str | None], bool] | None = None
+        self._current: _Open | None = None
+        self._last = -1
 
     # ------------------------------------------------------------------ helpers
     def close(self) -> None:
@@ -324,6 +335,8 @@ class _FileReader:
             )
         try:
             declared = json.loads(schema.data)
+            if not isinstance(declared, dict):
+                raise TypeError("not a JSON object")
             sdtype, sshape = declared["dtype"], declared["shape"]
         except (ValueError, KeyError, TypeError) as err:
             raise DemoSchemaError(self.path, f"{where}: malformed schema ({err})") from None
@@ -351,100 +364,39 @@ class _FileReader:
     ) -> Iterator[_Episode]:
         """Yield the complete, selected episodes; afterwards the counters describe the file."""
         verify = self._scope != "count"
-        collect = self._scope == "data"
-        current: _Open | None = None
-        last = -1
-        header = fmt.PAYLOAD_HEADER.unpack_from
+        self._select = select
         tensor = self._tensor
         try:
             for record in self._records:
                 if isinstance(record, Message):
-                    cid = record.channel_id
-                    spec = tensor.get(cid)
+                    spec = tensor.get(record.channel_id)
                     if spec is not None:
-                        data = record.data
-                        if current is None:
-                            raise self._corrupt(f"a message of key {spec.key} outside any episode")
-                        if len(data) < 16:
-                            raise self._corrupt(f"key {spec.key}: a {len(data)}-byte message")
-                        episode, step = header(data, 0)
-                        if len(data) != 16 + spec.nbytes:
-                            raise DemoSchemaError(
-                                self.path,
-                                f"key {spec.key}, episode {episode} step {step}: "
-                                f"{len(data) - 16} bytes of data, but the declared {spec.dtype} "
-                                f"{list(spec.shape)} takes {spec.nbytes}",
-                            )
-                        if episode != current.index:
-                            raise self._corrupt(
-                                f"key {spec.key}: a message of episode {episode} inside "
-                                f"episode {current.index}"
-                            )
-                        seen = current.counts.get(cid, 0)
-                        if step != seen:
-                            raise self._corrupt(
-                                f"key {spec.key}, episode {episode}: step {step} where step "
-                                f"{seen} was expected (a step is missing or out of place)"
-                            )
-                        current.counts[cid] = seen + 1
-                        if current.keep and cid in self._collect:
-                            current.payloads.setdefault(cid, []).append(data[16:])
-                    elif cid == self._episode_channel:
-                        event = self._event(record)
-                        kind, index = event["event"], event["episode"]
-                        if kind == "start":
-                            if current is not None:
-                                raise self._corrupt(
-                                    f"episode {index} starts before episode {current.index} "
-                                    "ended"
-                                )
-                            if index <= last:
-                                raise self._corrupt(f"episode {index} comes after episode {last}")
-                            mode, name = event.get("mode"), event.get("mode_name")
-                            keep = collect and (select is None or select(index, mode, name))
-                            current = _Open(index, mode, name, keep)
-                            last = self.max_index = index
-                        elif kind == "end":
-                            if current is None or current.index != index:
-                                raise self._corrupt(f"an end record for episode {index}, which is not open")
-                            length = event.get("length")
-                            if not isinstance(length, int) or isinstance(length, bool) or length < 1:
-                                raise self._corrupt(f"episode {index}: end record length {length!r}")
-                            if verify:
-                                self._verify_lengths(current, length)
-                            self._sealed = True
-                            self.check_requested_keys()
-                            self.complete_episodes += 1
-                            self.complete_steps += length
-                            self.lengths.append(length)
-                            self.modes[(current.mode, current.mode_name)] += 1
-                            done = current
-                            current = None
-                            if done.keep or (not collect and (select is None or select(index, done.mode, done.mode_name))):
-                                yield _Episode(index, done.mode, done.mode_name, length, done.payloads)
-                        elif kind == "abort":
-                            if current is None or current.index != index:
-                                raise self._corrupt(f"an abort record for episode {index}, which is not open")
-                            current = None
-                            self.aborted += 1
-                        else:
-                            raise self._corrupt(f"unknown episode event {kind!r}")
-                    elif cid not in self._channels:
-                        raise self._corrupt(f"a message on undeclared channel id {cid}")
+                        if verify:  # "count" skips tensor chunks (when indexed): ignore them
+                            self._on_tensor(record.channel_id, spec, record.data)
+                    elif record.channel_id == self._episode_channel:
+                        done = self._on_event(record)
+                        if done is not None:
+                            yield done
+                    elif record.channel_id not in self._channels:
+                        raise self._corrupt(
+                            f"a message on undeclared channel id {record.channel_id}"
+                        )
                 elif isinstance(record, Channel):
                     self._on_channel(record)
                 elif isinstance(record, Schema):
                     self._on_schema(record)
         finally:
             self.close()
+        current = self._current
         state = self._scanner.state
         if state.truncated:
             self.truncation = state.stop_reason
-            self.lost = 1 if current is not None else 0
+            cut_chunk = state.partial_opcode == OP_CHUNK  # a cut chunk: an episode was going on
+            self.lost = 1 if current is not None or cut_chunk else 0
             if self._on_truncated == "raise":
                 raise DemoTruncatedError(self.path, self.truncation_message(current))
             if self._on_truncated == "warn":
-                warnings.warn(self.truncation_message(current), DemoTruncatedWarning, stacklevel=3)
+                warnings.warn(self.truncation_message(current), DemoTruncatedWarning, stacklevel=2)
         elif current is not None:
             raise self._corrupt(f"episode {current.index} has no end record in a finished file")
         if self._episode_channel is None and state.chunks:
@@ -452,12 +404,80 @@ class _FileReader:
         if self._by_key:
             self.check_requested_keys()
 
+    def _on_tensor(self, cid: int, spec: KeySpec, data: memoryview) -> None:
+        current = self._current
+        if current is None:
+            raise self._corrupt(f"a message of key {spec.key} outside any episode")
+        if len(data) < 16:
+            raise self._corrupt(f"key {spec.key}: a {len(data)}-byte message")
+        episode, step = fmt.PAYLOAD_HEADER.unpack_from(data, 0)
+        if len(data) != 16 + spec.nbytes:
+            raise DemoSchemaError(
+                self.path,
+                f"key {spec.key}, episode {episode} step {step}: {len(data) - 16} bytes of data, "
+                f"but the declared {spec.dtype} {list(spec.shape)} takes {spec.nbytes}",
+            )
+        if episode != current.index:
+            raise self._corrupt(
+                f"key {spec.key}: a message of episode {episode} inside episode {current.index}"
+            )
+        seen = current.counts.get(cid, 0)
+        if step != seen:
+            raise self._corrupt(
+                f"key {spec.key}, episode {episode}: step {step} where step {seen} was expected "
+                "(a step is missing or out of place)"
+            )
+        current.counts[cid] = seen + 1
+        if current.keep and self._gather and cid in self._collect:
+            current.payloads.setdefault(cid, []).append(data[16:])
+
+    def _on_event(self, record: Message) -> _Episode | None:
+        """Handle a start/end/abort record; returns the episode an end record completes."""
+        event = self._event(record)
+        kind, index = event["event"], event["episode"]
+        current = self._current
+        if kind == "start":
+            if current is not None:
+                raise self._corrupt(f"episode {index} starts before episode {current.index} ended")
+            if index <= self._last:
+                raise self._corrupt(f"episode {index} comes after episode {self._last}")
+            mode, name = event.get("mode"), event.get("mode_name")
+            select = self._select
+            keep = select is None or select(index, mode, name)
+            self._current = _Open(index, mode, name, keep)
+            self._last = self.max_index = index
+            return None
+        if current is None or current.index != index:
+            raise self._corrupt(f"an {kind} record for episode {index}, which is not open")
+        if kind == "abort":
+            self._current = None
+            self.aborted += 1
+            return None
+        if kind != "end":
+            raise self._corrupt(f"unknown episode event {kind!r}")
+        length = event.get("length")
+        if not isinstance(length, int) or isinstance(length, bool) or length < 1:
+            raise self._corrupt(f"episode {index}: end record length {length!r}")
+        if self._scope != "count":
+            self._verify_lengths(current, length)
+        self._sealed = True
+        self.check_requested_keys()
+        self.complete_episodes += 1
+        self.complete_steps += length
+        self.lengths.append(length)
+        self.modes[(current.mode, current.mode_name)] += 1
+        self._current = None
+        if not current.keep:
+            return None
+        return _Episode(index, current.mode, current.mode_name, length, current.payloads)
+
     def truncation_message(self, current: _Open | None) -> str:
-        lost = ""
         if current is not None:
             steps = min((current.counts.get(c, 0) for c in self._tensor), default=0)
             on_disk = f", {steps} of its steps on disk" if self._scope != "count" else ""
             lost = f"; lost 1 incomplete episode (episode {current.index}{on_disk})"
+        elif self.lost:
+            lost = f"; lost 1 incomplete episode (episode {self.max_index + 1}: its start was cut)"
         else:
             lost = "; no episode in progress was lost"
         return (
@@ -498,7 +518,7 @@ class _FileReader:
 
 
 # ---------------------------------------------------------------------- arrays
-def _to_tensor(path: str, spec: KeySpec, buf: bytearray, n: int) -> torch.Tensor:
+def _to_tensor(path: str, spec: KeySpec, buf: bytearray | np.ndarray, n: int) -> torch.Tensor:
     array = np.frombuffer(buf, dtype=spec.np_dtype)
     if not array.dtype.isnative:
         array = array.astype(array.dtype.newbyteorder("="))
@@ -513,7 +533,7 @@ def _to_tensor(path: str, spec: KeySpec, buf: bytearray, n: int) -> torch.Tensor
 def _assemble(
     path: str,
     specs: list[KeySpec],
-    buffers: list[bytearray],
+    buffers: list[bytearray] | list[np.ndarray],
     n: int,
     episode_ids: torch.Tensor,
     steps: torch.Tensor,
@@ -535,9 +555,7 @@ def resolve_demo_paths(paths_or_glob: PathsLike) -> list[Path]:
         >>> resolve_demo_paths([])
         []
     """
-    items = (
-        [paths_or_glob] if isinstance(paths_or_glob, str | os.PathLike) else list(paths_or_glob)
-    )
+    items = [paths_or_glob] if isinstance(paths_or_glob, str | os.PathLike) else list(paths_or_glob)
     out: list[Path] = []
     for item in items:
         text = os.path.expanduser(os.fspath(item))
@@ -623,10 +641,16 @@ def _iter_raw(
     offset = 0
     for path in resolve_demo_paths(paths_or_glob):
         reader = _FileReader(path, scope=scope, keys=requested, on_truncated=on_truncated)
-        wanted_modes = _mode_filter(modes, reader.path, reader.metadata.get("mode_names"))
+        try:
+            wanted_modes = _mode_filter(modes, reader.path, reader.metadata.get("mode_names"))
+        except BaseException:
+            reader.close()
+            raise
         base = offset
 
-        def select(index: int, mode: int | None, _name: str | None, base: int = base) -> bool:
+        def select(
+            index: int, mode: int | None, _name: str | None, base=base, wanted_modes=wanted_modes
+        ) -> bool:
             if wanted_episodes is not None and base + index not in wanted_episodes:
                 return False
             return wanted_modes is None or mode in wanted_modes
@@ -715,43 +739,69 @@ def load_demos(
         >>> sorted(demos.keys()), demos["episode"].tolist(), demos["step"].tolist()
         (['episode', 'observation', 'step'], [0, 0, 2, 2], [0, 1, 0, 1])
     """
+    _check_on_truncated(on_truncated)
+    files = resolve_demo_paths(paths_or_glob)
+    # Count first (episode records only: cheap), then fill buffers of exactly that size.
+    total = count_demo_steps(
+        files,
+        modes=modes,
+        episodes=episodes,
+        on_truncated="raise" if on_truncated == "raise" else "ignore",
+    )
     specs: list[KeySpec] | None = None
     first_path = ""
-    buffers: list[bytearray] = []
-    episode_ids: list[np.ndarray] = []
-    steps: list[np.ndarray] = []
-    total = 0
-    readers: list[_FileReader] = []
+    dest: list[np.ndarray] = []
+    views: list[memoryview] = []
+    episode_ids = np.empty(total, dtype=np.int64)
+    steps = np.empty(total, dtype=np.int64)
+    filled = 0
     for reader, raw, episode_id in _iter_raw(
-        paths_or_glob, keys=keys, modes=modes, episodes=episodes, on_truncated=on_truncated
+        files, keys=keys, modes=modes, episodes=episodes, on_truncated=on_truncated
     ):
         channels = reader.collected
         file_specs = [reader._tensor[c] for c in channels]
         if specs is None:
             specs, first_path = file_specs, reader.path
-            buffers = [bytearray() for _ in specs]
+            dest = [np.empty(total * spec.nbytes, dtype=np.uint8) for spec in specs]
+            views = [memoryview(d) for d in dest]
         elif file_specs != specs:
             raise DemoSchemaError(reader.path, _spec_difference(specs, file_specs, first_path))
-        if not readers or readers[-1] is not reader:
-            readers.append(reader)
-        for buf, c in zip(buffers, channels, strict=True):
-            for view in raw.payloads.get(c, ()):
-                buf += view
+        n = raw.length
+        if filled + n > total:
+            raise DemoCorruptError(reader.path, "more steps than counted: did the file change?")
+        for spec, view, c in zip(specs, views, channels, strict=True):
+            size = spec.nbytes
+            pos = filled * size
+            for payload in raw.payloads.get(c, ()):
+                view[pos : pos + size] = payload
+                pos += size
         raw.payloads.clear()
-        episode_ids.append(np.full(raw.length, episode_id, dtype=np.int64))
-        steps.append(np.arange(raw.length, dtype=np.int64))
-        total += raw.length
+        episode_ids[filled : filled + n] = episode_id
+        steps[filled : filled + n] = np.arange(n)
+        filled += n
+    if filled != total:
+        raise DemoCorruptError(
+            first_path or str(files[0]),
+            f"counted {total} steps but read {filled}: did a file change while loading?",
+        )
+    for v in views:
+        v.release()
     if specs is None:  # nothing selected: an empty TensorDict with the stored keys
-        specs = _empty_specs(paths_or_glob, keys, on_truncated)
-        buffers = [bytearray() for _ in specs]
-    ids = torch.from_numpy(np.concatenate(episode_ids)) if episode_ids else torch.zeros(0).long()
-    st = torch.from_numpy(np.concatenate(steps)) if steps else torch.zeros(0).long()
-    return _assemble(first_path, specs, buffers, total, ids, st)
+        specs = _empty_specs(files, keys)
+        dest = [np.empty(0, dtype=np.uint8) for _ in specs]
+    return _assemble(
+        first_path,
+        specs,
+        dest,
+        total,
+        torch.from_numpy(episode_ids),
+        torch.from_numpy(steps),
+    )
 
 
-def _empty_specs(paths_or_glob: PathsLike, keys, on_truncated: OnTruncated) -> list[KeySpec]:
+def _empty_specs(files: list[Path], keys) -> list[KeySpec]:
     requested = _normalize_keys(keys)
-    for path in resolve_demo_paths(paths_or_glob):
+    for path in files:
         reader = _FileReader(path, scope="count", keys=requested, on_truncated="ignore")
         for _ in reader.episodes(lambda *a: False):
             pass
@@ -897,6 +947,3 @@ def count_demo_steps(
             scope="count",
         )
     )
-
-
-_ = DemoFormatError  # re-exported for type checkers of this module's users

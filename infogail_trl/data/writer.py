@@ -246,7 +246,7 @@ class DemoWriter:
         return self._begin(mode, mode_from_data=False)
 
     def add_step(self, step: TensorDictBase) -> None:
-        """Append one step (batch ``[]`` or ``[1]``) to the episode in progress (started if none)."""
+        """Append one step (batch ``[]`` or ``[1]``) to the episode in progress (or start one)."""
         self._check_usable()
         td = step
         if td.batch_dims == 1 and td.batch_size[0] == 1:

@@ -59,6 +59,8 @@ class CirclesEnv(EnvBase):
             raise ValueError(f"CirclesEnv: horizon must be >= 1, got {horizon}")
         if speed <= 0:
             raise ValueError(f"CirclesEnv: speed must be > 0, got {speed}")
+        if start_noise < 0:
+            raise ValueError(f"CirclesEnv: start_noise must be >= 0, got {start_noise}")
         super().__init__(device=device, batch_size=batch_size)
         self.horizon = int(horizon)
         self.speed = float(speed)

@@ -55,8 +55,8 @@ class CirclesExpert(TensorDictModuleBase):
         >>> from infogail_trl.experts import CirclesExpert
         >>> expert = CirclesExpert(seed=0)
         >>> td = TensorDict(observation=torch.zeros(3, 10), mode=torch.arange(3), batch_size=[3])
-        >>> expert(td)["action"].norm(dim=-1)
-        tensor([1., 1., 1.])
+        >>> torch.allclose(expert(td)["action"].norm(dim=-1), torch.ones(3))
+        True
     """
 
     in_keys = ["observation", "mode"]

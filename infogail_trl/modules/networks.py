@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["ACTIVATIONS", "StateBody", "activation_class"]
+__all__ = ["ACTIVATIONS", "StateBody", "activation_class", "scale_uint8"]
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU, "elu": nn.ELU}
 
@@ -24,6 +24,18 @@ def activation_class(name: str) -> type[nn.Module]:
         raise ValueError(
             f"unknown activation {name!r}; expected one of {sorted(ACTIVATIONS)}"
         ) from None
+
+
+def scale_uint8(image: torch.Tensor) -> torch.Tensor:
+    """uint8 pixels to the floats the networks see: ``(x - 128) / 128`` (the authors' scaling).
+
+    Example:
+        >>> import torch
+        >>> from infogail_trl.modules.networks import scale_uint8
+        >>> scale_uint8(torch.tensor([0, 128, 255], dtype=torch.uint8)).tolist()
+        [-1.0, 0.0, 0.9921875]
+    """
+    return (image.float() - 128.0) / 128.0
 
 
 class StateBody(nn.Module):
@@ -108,7 +120,7 @@ class StateBody(nn.Module):
                 )
         lead = state.shape[:-nd]
         if state.dtype == torch.uint8:
-            state = (state.float() - 128.0) / 128.0
+            state = scale_uint8(state)
         h = self.trunk(state.reshape(-1, *self.state_shape).float())
         h = torch.cat([h, *(v.reshape(-1, v.shape[-1]).to(h.dtype) for v in vectors)], dim=-1)
         return self.mlp(h).reshape(*lead, self.out_dim)

@@ -10,6 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
+from infogail_trl.modules.networks import scale_uint8
 from infogail_trl.modules.posterior import Posterior
 
 __all__ = ["CRITIC_LOSSES", "InfoGAILLoss"]
@@ -107,16 +108,14 @@ class InfoGAILLoss(LossModule):
             )
         return td.select(*keys)
 
-    def score(self, td: TensorDictBase) -> torch.Tensor:
-        """D(s, a), shape ``[..., 1]``."""
-        return self.critic(self._inputs(td, list(self.critic.in_keys), "critic")).get(
-            self.score_key
-        )
+    def score(self, td: TensorDictBase, *, what: str = "critic") -> torch.Tensor:
+        """D(s, a), shape ``[..., 1]`` (``what`` names the batch in error messages)."""
+        return self.critic(self._inputs(td, list(self.critic.in_keys), what)).get(self.score_key)
 
     def critic_loss(self, generated: TensorDictBase, expert: TensorDictBase) -> TensorDictBase:
         """The critic objective on one generated and one expert minibatch."""
-        d_gen = self.score(generated)
-        d_exp = self.score(expert)
+        d_gen = self.score(generated, what="generated")
+        d_exp = self.score(expert, what="expert")
         out = TensorDict(
             critic_generated=d_gen.mean().detach(), critic_expert=d_exp.mean().detach()
         )
@@ -134,23 +133,32 @@ class InfoGAILLoss(LossModule):
         return out
 
     def gradient_penalty(self, generated: TensorDictBase, expert: TensorDictBase) -> torch.Tensor:
-        """``E[(||grad_x D(x_hat)|| - 1)^2]`` on random interpolates of all float inputs."""
-        n = min(generated.shape[0], expert.shape[0])
+        """``E[(||grad_x D(x_hat)|| - 1)^2]`` on random interpolates of the critic's inputs.
+
+        Both batches are flattened to pairs and the first ``min(n_generated, n_expert)`` of each
+        are mixed. uint8 images are mapped to the floats the network sees (``(x - 128) / 128``,
+        as :class:`~infogail_trl.modules.StateBody` does) before they are interpolated.
+        """
         keys = list(self.critic.in_keys)
-        g = self._inputs(generated, keys, "generated")[:n]
-        e = self._inputs(expert, keys, "expert")[:n]
+        g = self._inputs(generated, keys, "generated").reshape(-1)
+        e = self._inputs(expert, keys, "expert").reshape(-1)
+        n = min(g.shape[0], e.shape[0])
+        g, e = g[:n], e[:n]
         eps = torch.rand(n, device=g.device)
-        mixed, leaves = g.empty(), []
-        for k in keys:
-            a, b = g.get(k).float(), e.get(k).float()
-            w = eps.reshape(n, *([1] * (a.ndim - 1)))
-            x = (w * a + (1 - w) * b).requires_grad_(True)
-            mixed.set(k, x)
-            leaves.append(x)
-        score = self.critic(mixed).get(self.score_key)
-        grads = torch.autograd.grad(score.sum(), leaves, create_graph=True)
-        norm = torch.cat([gr.reshape(n, -1) for gr in grads], dim=-1).norm(dim=-1)
-        return (norm - 1).pow(2).mean()
+        differentiable = torch.is_grad_enabled()
+        # The penalty needs input gradients, also when evaluated under torch.no_grad().
+        with torch.enable_grad():
+            mixed, leaves = g.empty(), []
+            for k in keys:
+                a, b = _as_float_input(g.get(k)), _as_float_input(e.get(k))
+                w = eps.reshape(n, *([1] * (a.ndim - 1)))
+                x = (w * a + (1 - w) * b).detach().requires_grad_(True)
+                mixed.set(k, x)
+                leaves.append(x)
+            score = self.critic(mixed).get(self.score_key)
+            grads = torch.autograd.grad(score.sum(), leaves, create_graph=differentiable)
+            norm = torch.cat([gr.reshape(n, -1) for gr in grads], dim=-1).norm(dim=-1)
+            return (norm - 1).pow(2).mean()
 
     @torch.no_grad()
     def clip_critic_weights(self) -> None:
@@ -171,8 +179,25 @@ class InfoGAILLoss(LossModule):
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        generated = tensordict.get(self.tensor_keys.generated)
-        expert = tensordict.get(self.tensor_keys.expert)
+        """``loss_critic``, ``loss_posterior`` and diagnostics of a generated + expert batch."""
+        batches = []
+        for what, key in (
+            ("generated", self.tensor_keys.generated),
+            ("expert", self.tensor_keys.expert),
+        ):
+            sub = tensordict.get(key, None)
+            if not isinstance(sub, TensorDictBase):
+                raise KeyError(
+                    f"InfoGAILLoss: expected the {what} pairs as a sub-tensordict under {key!r} "
+                    f"(rename with set_keys({what}=...)); the input has "
+                    f"{sorted(map(str, tensordict.keys()))}"
+                )
+            batches.append(sub)
+        generated, expert = batches
         out = self.critic_loss(generated, expert)
         out.update(self.posterior_loss(generated))
         return out
+
+
+def _as_float_input(x: torch.Tensor) -> torch.Tensor:
+    return scale_uint8(x) if x.dtype == torch.uint8 else x.float()

@@ -48,12 +48,17 @@ class RewardTermTransform(Transform):
                 f"tensordict (keys: {sorted(map(str, next_td.keys(True, True)))})"
             )
         reward = next_td.get(self.reward_key)
-        if self.env_reward_key not in next_td.keys(include_nested=True):
-            next_td.set(self.env_reward_key, reward.clone())
+        keep_env_reward = self.env_reward_key not in next_td.keys(include_nested=True)
+        scored = next_td
+        if keep_env_reward:
+            # Kept on a shallow copy first, so that a failing term leaves the batch untouched.
+            scored = next_td.clone(False).set(self.env_reward_key, reward.clone())
         with torch.no_grad():
-            term = self.term(inputs, next_td).to(reward.dtype)
+            term = self.term(inputs, scored).to(reward.dtype)
         if term.shape != reward.shape:
             term = term.reshape(reward.shape)
+        if keep_env_reward:
+            next_td.set(self.env_reward_key, scored.get(self.env_reward_key))
         next_td.set(self.reward_key, term if self.replace else reward + term)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -77,8 +82,15 @@ class RewardTermTransform(Transform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
         # Like RewardSum's episode reward: the kept env reward is an observation-like entry,
         # so reset states carry it too (zero: no reward has been received yet).
+        # The parent holds the transforms *before* this one, so when this transform is the one
+        # that adds the entry, its spec is the parent's reward spec (not an observation yet).
         if self.env_reward_key not in tensordict_reset.keys(True):
-            spec = self.parent.full_observation_spec.get(self.env_reward_key, None)
+            parent = self.parent
+            spec = None
+            if parent is not None:
+                spec = parent.full_observation_spec.get(self.env_reward_key, None)
+                if spec is None:
+                    spec = parent.full_reward_spec.get(self.reward_key, None)
             if spec is not None:
                 tensordict_reset.set(self.env_reward_key, spec.zero())
         return tensordict_reset

@@ -10,6 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
+from torchrl.envs.transforms.utils import _get_reset
 
 __all__ = ["LatentCode", "PRIORS"]
 
@@ -37,7 +38,10 @@ class LatentCode(TensorDictPrimer):
         probs: probabilities of the categorical values (default uniform).
         low, high: bounds of the uniform prior.
         out_key: where the code is written.
-        seed: seed of the transform's own generator.
+        seed: seed of the transform's own generator. ``None`` (default) seeds it from torch's
+            global generator at the first draw, so ``torch.manual_seed`` makes runs reproducible
+            and the workers of a seeded ``ParallelEnv`` (``penv.set_seed(s)`` seeds each
+            worker's global generator differently) draw different codes.
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -101,8 +105,9 @@ class LatentCode(TensorDictPrimer):
         self.low, self.high = float(low), float(high)
         self.out_key = out_key
         self._fixed: torch.Tensor | None = None
-        self._generator = torch.Generator()
-        self._generator.manual_seed(0 if seed is None else int(seed))
+        self._generator: torch.Generator | None = None
+        if seed is not None:
+            self.manual_seed(seed)
         super().__init__(
             primers=Composite({out_key: spec}),
             default_value=self._draw_for_reset,
@@ -131,8 +136,17 @@ class LatentCode(TensorDictPrimer):
 
     def manual_seed(self, seed: int) -> LatentCode:
         """Reseed the code generator."""
+        if self._generator is None:
+            self._generator = torch.Generator()
         self._generator.manual_seed(int(seed))
         return self
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The code generator (seeded from torch's global generator on first use if unseeded)."""
+        if self._generator is None:
+            self.manual_seed(int(torch.randint(0, 2**62, ()).item()))
+        return self._generator
 
     def sample(self, shape: Sequence[int] | torch.Size = ()) -> torch.Tensor:
         """Draw codes of shape ``[*shape, dim]`` from the prior (or the fixed code)."""
@@ -148,14 +162,14 @@ class LatentCode(TensorDictPrimer):
             return fixed.expand(*shape, self.dim).clone()
         n = shape.numel()
         if self.prior == "categorical":
-            idx = torch.multinomial(self.probs, n, replacement=True, generator=self._generator)
+            idx = torch.multinomial(self.probs, n, replacement=True, generator=self.generator)
             code = torch.nn.functional.one_hot(idx, self.dim).float()
         elif self.prior == "uniform":
             code = self.low + (self.high - self.low) * torch.rand(
-                n, self.dim, generator=self._generator
+                n, self.dim, generator=self.generator
             )
         else:
-            code = torch.randn(n, self.dim, generator=self._generator)
+            code = torch.randn(n, self.dim, generator=self.generator)
         return code.reshape(*shape, self.dim).to(self.probs.device)
 
     def one_hot(self, index: int) -> torch.Tensor:
@@ -212,6 +226,38 @@ class LatentCode(TensorDictPrimer):
         n = int(reset.sum())
         code = self.sample(reset.shape)[reset] if self._fixed is not None else self.sample((n,))
         return TensorDict({self.out_key: code}, batch_size=[n])
+
+    def _reset_func(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        # TensorDictPrimer's partial-reset path replaces the base env's reset output by a
+        # zero-filled tensordict (the reset envs' observations and done flags are lost); here the
+        # code is redrawn where "_reset" is set and the previous code kept elsewhere.
+        parent = self.parent
+        if (
+            parent is not None
+            and parent.batch_locked
+            and self.primers.shape[: len(parent.shape)] != parent.batch_size
+        ):
+            self.primers = self._expand_shape(self.primers)
+        reset = _get_reset(self.reset_key, tensordict)
+        if not reset.any():
+            return tensordict_reset
+        drawn = self._draw_for_reset(reset).get(self.out_key)
+        if reset.all():
+            code = drawn
+        else:
+            previous = tensordict.get(self.out_key, None)
+            if previous is None:
+                previous = tensordict_reset.get(self.out_key, None)
+            if previous is None:
+                code = self.sample(reset.shape)
+            else:
+                code = previous.clone()
+            code[reset] = drawn.to(code.device)
+        device = tensordict_reset.device
+        tensordict_reset.set(self.out_key, code if device is None else code.to(device))
+        return tensordict_reset
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Draw one code per element of ``tensordict`` (the offline / replay-buffer path)."""

@@ -51,4 +51,11 @@ class PosteriorReward(RewardTermTransform):
         self.coef = float(coef)
 
     def term(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
+        needed = [*self.posterior.in_keys, self.posterior.latent_key]
+        missing = [k for k in needed if k not in tensordict.keys(True)]
+        if missing:
+            raise KeyError(
+                f"PosteriorReward: the posterior needs {missing}, absent from the tensordict "
+                f"(keys: {sorted(map(str, tensordict.keys(True, True)))})"
+            )
         return self.coef * self.posterior.log_prob(tensordict).unsqueeze(-1)

@@ -1,0 +1,183 @@
+"""InfoGAILTrainer: the iteration, replay-buffer switch, exact resume, learning, config errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from infogail_trl.cli.train import CONFIG_DIR
+from infogail_trl.evaluation import posterior_accuracy
+from infogail_trl.experiment import build_trainer, trainer_config
+from infogail_trl.experts import collect_circles_demos
+
+
+def make_cfg(*overrides: str) -> DictConfig:
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(
+            "config",
+            overrides=[
+                "experiment=circles",
+                "data_root=/nonexistent",  # expert data is passed in: nothing is read from disk
+                "env.n_envs=8",
+                "trainer.progress_bar=false",
+                "trainer.bc_epochs=2",
+                *overrides,
+            ],
+        )
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return collect_circles_demos(episodes_per_mode=4, seed=7)
+
+
+def small_trainer(demos, *overrides: str, run_dir=None):
+    cfg = make_cfg(
+        "trainer.critic_steps=2",
+        "trainer.posterior_steps=2",
+        "trainer.value_epochs=1",
+        "trainer.critic_batch_size=64",
+        "trainer.posterior_batch_size=64",
+        *overrides,
+    )
+    return build_trainer(cfg, expert=demos, evaluate=False, run_dir=run_dir)
+
+
+def test_iteration_steps_write_rewards_and_advantages(demos):
+    trainer = small_trainer(demos)
+    batch = trainer.collect()
+    assert batch.shape == (8, 128)
+    codes = batch["latent"]
+    assert torch.equal(codes, codes[:, :1].expand_as(codes)), "code must be held per episode"
+    trainer.extend_generated(batch)
+    critic_stats = trainer.update_critic()
+    post_stats = trainer.update_posterior()
+    assert "loss_critic" in critic_stats and "loss_posterior" in post_stats
+    reward_stats = trainer.compute_rewards(batch)
+    assert ("next", "env_reward") in batch.keys(True)
+    assert reward_stats["reward_info"] < 0  # lambda_info * log Q, with log Q < 0
+    policy_stats = trainer.update_policy(batch)
+    assert "advantage" in batch.keys() and "value_target" in batch.keys()
+    assert policy_stats["kl"] <= trainer.config.max_kl * (1 + 1e-4)
+    assert "loss_value" in policy_stats
+
+
+def test_expert_mode_labels_are_never_used(demos):
+    trainer = small_trainer(demos)
+    assert "mode" not in trainer.expert_data.keys()
+    assert "mode" not in trainer.expert_buffer.sample().keys()
+
+
+def test_gail_skips_the_posterior(demos):
+    trainer = small_trainer(demos, "algo=gail")
+    assert trainer.config.lambda_info == 0
+    before = [p.clone() for p in trainer.posterior.parameters()]
+    trainer.train_iteration()
+    assert all(torch.equal(a, b) for a, b in zip(before, trainer.posterior.parameters()))
+    assert "reward_info" not in trainer.history[-1]
+
+
+def test_replay_buffer_switch(demos):
+    with_rb = small_trainer(demos, "trainer.replay_buffer=true")
+    without_rb = small_trainer(demos, "trainer.replay_buffer=false")
+    for _ in range(2):
+        for trainer in (with_rb, without_rb):
+            trainer.extend_generated(trainer.collect())
+    frames = with_rb.config.frames_per_batch
+    assert len(with_rb.generated_buffer) == 2 * frames  # accumulates across iterations
+    assert len(without_rb.generated_buffer) == frames  # only the current batch ("InfoGAIL\RB")
+
+
+def test_checkpoint_then_resume_gives_the_same_next_iteration(demos, tmp_path):
+    torch.manual_seed(0)
+    straight = small_trainer(demos, "trainer.checkpoint_every=1", run_dir=tmp_path / "a")
+    straight.pretrain_bc()
+    straight.train_iteration()
+    ckpt = tmp_path / "iteration1.pt"
+    (tmp_path / "a" / "checkpoint.pt").rename(ckpt)
+    expected = straight.train_iteration()
+
+    resumed = small_trainer(demos, run_dir=tmp_path / "b")
+    resumed.train_iteration()  # diverge first: the checkpoint must overwrite everything
+    resumed.load_checkpoint(ckpt)
+    assert resumed.iteration == 1
+    got = resumed.train_iteration()
+    for key in ("loss_critic", "loss_posterior", "reward", "kl", "loss_value"):
+        assert got[key] == pytest.approx(expected[key], rel=1e-6, abs=1e-9), key
+    for a, b in zip(straight.policy.parameters(), resumed.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_damaged_checkpoint_names_the_file(demos, tmp_path):
+    trainer = small_trainer(demos)
+    bad = tmp_path / "checkpoint.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="checkpoint.pt"):
+        trainer.load_checkpoint(bad)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        trainer.load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_save_checkpoint_is_atomic(demos, tmp_path, monkeypatch):
+    trainer = small_trainer(demos)
+    path = trainer.save_checkpoint(tmp_path / "checkpoint.pt")
+    before = path.read_bytes()
+
+    def crash(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(RuntimeError, match="disk full"):
+        trainer.save_checkpoint(path)
+    assert path.read_bytes() == before  # the earlier checkpoint is intact
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temp file left
+
+
+def test_short_run_learns_codes_well_above_chance():
+    torch.manual_seed(0)
+    demos = collect_circles_demos(episodes_per_mode=10, seed=3)
+    cfg = make_cfg("env.n_envs=32", "trainer.bc_epochs=10", "trainer.iterations=35", "seed=0")
+    trainer = build_trainer(cfg, expert=demos, evaluate=False)
+    trainer.pretrain_bc()
+    start, _ = posterior_accuracy(trainer.posterior, demos)
+    trainer.train()
+    end, _ = posterior_accuracy(trainer.posterior, demos)
+    assert start < 0.55  # chance, under the best code-to-mode matching, is about 0.4
+    assert end > 0.65, f"posterior accuracy on expert pairs only reached {end:.3f}"
+
+
+def test_unknown_trainer_option_is_named():
+    cfg = make_cfg("+trainer.critc_lr=1")
+    with pytest.raises(KeyError, match="critc_lr"):
+        trainer_config(cfg)
+
+
+def test_unknown_policy_optimizer():
+    with pytest.raises(ValueError, match="policy_optimizer"):
+        trainer_config(make_cfg("trainer.policy_optimizer=sgd"))
+
+
+def test_unknown_env_and_prior(demos):
+    with pytest.raises(ValueError, match="env.name"):
+        build_trainer(make_cfg("env.name=torcs"), expert=demos, evaluate=False)
+    with pytest.raises(ValueError, match="unknown prior"):
+        build_trainer(make_cfg("latent.prior=dirichlet"), expert=demos, evaluate=False)
+
+
+def test_expert_with_wrong_key_or_shape(demos):
+    with pytest.raises(KeyError, match="observation"):
+        small_trainer(demos.exclude("observation"))
+    bad = demos.clone()
+    bad.set("observation", torch.zeros(*demos.shape, 7))
+    with pytest.raises(ValueError, match="observation"):
+        small_trainer(bad)
+
+
+def test_ppo_iteration_runs(demos):
+    trainer = small_trainer(demos, "policy_opt=ppo", "trainer.ppo_epochs=1")
+    before = [p.clone() for p in trainer.policy.parameters()]
+    stats = trainer.train_iteration()
+    assert "loss_objective" in stats
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.policy.parameters()))

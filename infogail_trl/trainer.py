@@ -75,6 +75,7 @@ class TrainerConfig:
     # reward = scale * r(D) + offset + lambda_info log Q + lambda_env env_reward
     lambda_info: float = 1.0
     lambda_env: float = 0.0
+    critic_reward: str = "auto"  # auto (wgan -> -D, gan -> -log D) | wgan | gan | gan_logit
     critic_reward_scale: float = 1.0
     critic_reward_offset: float = 0.0
     normalize_critic_reward: bool = False
@@ -104,6 +105,12 @@ class TrainerConfig:
     checkpoint_every: int = 10
     progress_bar: bool = True
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def reward_convention(self) -> str:
+        """The :func:`~infogail_trl.transforms.critic_reward` convention of this config."""
+        if self.critic_reward != "auto":
+            return self.critic_reward
+        return "gan" if self.critic_loss == "gan" else "wgan"
 
     def validate(self) -> None:
         if self.policy_optimizer not in POLICY_OPTIMIZERS:
@@ -208,7 +215,7 @@ class InfoGAILTrainer:
 
         self.critic_reward = CriticReward(
             critic,
-            convention="gan" if config.critic_loss == "gan" else "wgan",
+            convention=config.reward_convention(),
             scale=config.critic_reward_scale,
             offset=config.critic_reward_offset,
         )

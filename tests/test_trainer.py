@@ -37,7 +37,7 @@ def small_trainer(demos, *overrides: str, run_dir=None):
     cfg = make_cfg(
         "trainer.critic_steps=2",
         "trainer.posterior_steps=2",
-        "trainer.value_epochs=1",
+        "++trainer.value_epochs=1",
         "trainer.critic_batch_size=64",
         "trainer.posterior_batch_size=64",
         *overrides,
@@ -75,7 +75,9 @@ def test_gail_skips_the_posterior(demos):
     assert trainer.config.lambda_info == 0
     before = [p.clone() for p in trainer.posterior.parameters()]
     trainer.train_iteration()
-    assert all(torch.equal(a, b) for a, b in zip(before, trainer.posterior.parameters()))
+    assert all(
+        torch.equal(a, b) for a, b in zip(before, trainer.posterior.parameters(), strict=True)
+    )
     assert "reward_info" not in trainer.history[-1]
 
 
@@ -180,4 +182,6 @@ def test_ppo_iteration_runs(demos):
     before = [p.clone() for p in trainer.policy.parameters()]
     stats = trainer.train_iteration()
     assert "loss_objective" in stats
-    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.policy.parameters()))
+    assert any(
+        not torch.equal(a, b) for a, b in zip(before, trainer.policy.parameters(), strict=True)
+    )

@@ -1,7 +1,8 @@
 """``infogail-eval``: evaluate a run folder, or draw the paper's Figure 2 from several runs.
 
-    infogail-eval RUN_DIR                       # metrics.json + report.md + figures/ in RUN_DIR
-    infogail-eval --compare BC_RUN GAIL_RUN INFOGAIL_RUN --out figure2.png
+infogail-eval RUN_DIR                       # metrics.json + report.md + figures/ in RUN_DIR
+infogail-eval --compare BC_RUN GAIL_RUN INFOGAIL_RUN --out figure2.png
+infogail-eval --table RUN [RUN ...]         # a markdown table of the runs' metrics.json
 """
 
 from __future__ import annotations
@@ -15,7 +16,16 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-__all__ = ["evaluate_run", "compare_runs", "main"]
+__all__ = ["evaluate_run", "compare_runs", "metrics_table", "main"]
+
+TABLE_COLUMNS = (
+    "posterior_accuracy",
+    "modes_reproduced",
+    "code_consistency",
+    "circle_fit_error",
+    "train_wall_time_s",
+    "env_frames",
+)
 
 
 def evaluate_run(
@@ -102,23 +112,61 @@ def _expert_panel(expert, episodes, per_mode: int):
     return ("Expert", pos, torch.tensor(labels), "mode")
 
 
+def metrics_table(run_dirs: Sequence[str | Path]) -> str:
+    """A markdown table (one row per run, then a mean per algo) of the runs' ``metrics.json``."""
+    rows, by_algo = [], {}
+    for run_dir in run_dirs:
+        path = Path(run_dir) / "metrics.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"metrics_table: no metrics.json in {run_dir}")
+        m = json.loads(path.read_text())
+        rows.append((str(m.get("algo", "?")), str(m.get("seed", "?")), m))
+        by_algo.setdefault(str(m.get("algo", "?")), []).append(m)
+
+    def cell(v):
+        if v is None:
+            return "n/a"
+        return f"{v:.3f}" if isinstance(v, float) else str(v)
+
+    lines = ["| algo | seed | " + " | ".join(TABLE_COLUMNS) + " |"]
+    lines.append("|" + "---|" * (len(TABLE_COLUMNS) + 2))
+    for algo, seed, m in rows:
+        lines.append(
+            f"| {algo} | {seed} | " + " | ".join(cell(m.get(c)) for c in TABLE_COLUMNS) + " |"
+        )
+    for algo, ms in by_algo.items():
+        means = []
+        for c in TABLE_COLUMNS:
+            vals = [m[c] for m in ms if isinstance(m.get(c), (int, float))]
+            means.append(cell(sum(vals) / len(vals)) if vals else "n/a")
+        lines.append(f"| **{algo} mean** | {len(ms)} seeds | " + " | ".join(means) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point of ``infogail-eval``."""
     parser = argparse.ArgumentParser(prog="infogail-eval", description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", help="run folder(s) written by infogail-train")
     parser.add_argument("--compare", action="store_true", help="draw one comparison figure")
+    parser.add_argument("--table", action="store_true", help="print a markdown metrics table")
     parser.add_argument("--out", default="figure2.png", help="output PNG of --compare")
     parser.add_argument("--episodes-per-code", type=int, default=None)
     parser.add_argument("--seed", type=int, default=None)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        if args.compare:
+        if args.table:
+            print(metrics_table(args.runs))
+        elif args.compare:
             print(compare_runs(args.runs, args.out))
         else:
             for run in args.runs:
                 m = evaluate_run(run, episodes_per_code=args.episodes_per_code, seed=args.seed)
-                print(json.dumps({run: {k: v for k, v in m.items() if not isinstance(v, (list, dict))}}))
+                print(
+                    json.dumps(
+                        {run: {k: v for k, v in m.items() if not isinstance(v, (list, dict))}}
+                    )
+                )
     except (FileNotFoundError, ValueError, KeyError) as err:
         print(f"infogail-eval: {err}", file=sys.stderr)
         return 2

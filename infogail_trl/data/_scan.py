@@ -288,26 +288,28 @@ class RecordScanner:
         """
         pending: deque[Any] = deque()
         pool: ThreadPoolExecutor | None = None
+        producer = self._top_level()
         try:
-            try:
-                for item in self._top_level():
-                    if (
-                        isinstance(item, _ChunkJob)
-                        and self._workers
-                        and item.usize >= _PREFETCH_MIN
-                    ):
-                        if pool is None:
-                            pool = ThreadPoolExecutor(self._workers, thread_name_prefix="mcap-read")
-                        pending.append(pool.submit(self._decode, item))
-                    else:
-                        pending.append(item)
-                    while len(pending) > _PREFETCH_DEPTH:
-                        yield from self._resolve(pending.popleft())
-            except Exception as err:  # raised once the records before it are out
-                pending.append(_Raise(err))
+            while True:
+                try:
+                    item = next(producer)
+                except StopIteration:
+                    break
+                except Exception as err:  # raised once the records before it are out
+                    pending.append(_Raise(err))
+                    break
+                if isinstance(item, _ChunkJob) and self._workers and item.usize >= _PREFETCH_MIN:
+                    if pool is None:
+                        pool = ThreadPoolExecutor(self._workers, thread_name_prefix="mcap-read")
+                    pending.append(pool.submit(self._decode, item))
+                else:
+                    pending.append(item)
+                while len(pending) > _PREFETCH_DEPTH:
+                    yield from self._resolve(pending.popleft())
             while pending:
                 yield from self._resolve(pending.popleft())
         finally:
+            producer.close()
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)
 

@@ -11,16 +11,18 @@ from infogail_trl.transforms._learned_reward import RewardTermTransform
 
 __all__ = ["CriticReward", "CONVENTIONS", "critic_reward"]
 
-CONVENTIONS = ("wgan", "gan")
+CONVENTIONS = ("wgan", "gan", "gan_logit")
 
 
 def critic_reward(score: torch.Tensor, *, convention: str) -> torch.Tensor:
     """The reward of a critic ``score`` (higher where D says "generated", as the loss trains it).
 
-    ``"wgan"``: ``-D(s, a)``. ``"gan"``: ``-log sigmoid(D(s, a))``, with D a logit of "generated"
-    (the paper's ``-log D``).
+    - ``"wgan"``: ``-D(s, a)``.
+    - ``"gan"``: ``-log D(s, a)`` with ``D = sigmoid(score)`` the probability of "generated"
+      (the paper's objective); it saturates where the critic is sure a pair is generated.
+    - ``"gan_logit"``: ``log(1 - D) - log D = -score``, informative on both sides.
     """
-    if convention == "wgan":
+    if convention == "wgan" or convention == "gan_logit":
         return -score
     if convention == "gan":
         return torch.nn.functional.softplus(-score)
@@ -36,7 +38,8 @@ class CriticReward(RewardTermTransform):
 
     Args:
         critic: a TensorDictModule reading (s, a) and writing one score per step (``[..., 1]``).
-        convention: ``"wgan"`` (reward ``-D``) or ``"gan"`` (reward ``-log D``).
+        convention: ``"wgan"`` (reward ``-D``), ``"gan"`` (reward ``-log D``) or
+            ``"gan_logit"`` (reward ``log(1 - D) - log D``); see :func:`critic_reward`.
         scale, offset: affine map of the reward (the authors use e.g. ``2 + 0.1 D``).
         score_key: the critic's output key (default: its first out_key).
 

@@ -32,6 +32,7 @@ from infogail_trl.data import (
     load_demos,
     read_demo_metadata,
 )
+from infogail_trl.data import _scan as scan_module
 from infogail_trl.data.format import PAYLOAD_HEADER, metadata_checksum
 
 
@@ -278,6 +279,7 @@ _CRASH_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
 def test_writer_process_killed_mid_episode(tmp_path):
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
@@ -309,8 +311,12 @@ def _alarm(signum, frame):
     raise _Timeout
 
 
-def test_fuzz_truncations_and_byte_flips(tmp_path):
-    rng = random.Random(1234)
+@pytest.mark.skipif(not hasattr(signal, "SIGALRM"), reason="needs SIGALRM for the time bound")
+@pytest.mark.parametrize("threads", [False, True], ids=["inline", "worker-threads"])
+def test_fuzz_truncations_and_byte_flips(tmp_path, monkeypatch, threads):
+    if threads:  # decode every chunk in the worker threads (normally only big ones)
+        monkeypatch.setattr(scan_module, "_PREFETCH_MIN", 0)
+    rng = random.Random(1234 + threads)
     bases = []
     for compression in ("zstd", "lz4", "none"):
         path = tmp_path / f"base-{compression}.mcap"

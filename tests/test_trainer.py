@@ -185,3 +185,15 @@ def test_ppo_iteration_runs(demos):
     assert any(
         not torch.equal(a, b) for a, b in zip(before, trainer.policy.parameters(), strict=True)
     )
+
+
+def test_same_seed_same_result_different_seed_differs(demos):
+    def first_iteration(seed: int) -> dict:
+        trainer = small_trainer(demos, f"seed={seed}")
+        trainer.pretrain_bc()
+        return trainer.train_iteration()
+
+    a, b, c = first_iteration(3), first_iteration(3), first_iteration(4)
+    for key in ("loss_critic", "loss_posterior", "reward", "loss_value"):
+        assert a[key] == b[key], key
+    assert a["reward"] != c["reward"]

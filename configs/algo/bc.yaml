@@ -4,6 +4,6 @@ defaults:
   - infogail
 algo:
   name: bc
+  adversarial: false   # no critic / posterior / policy-gradient iterations
 trainer:
-  iterations: 0
   bc_epochs: 50

@@ -5,6 +5,7 @@
 # (the paper's TORCS setting; see README).
 algo:
   name: infogail
+  adversarial: true
 trainer:
   iterations: 120
   # generated-sample replay buffer ("RB"); false = InfoGAIL\RB (current batch only)

@@ -63,7 +63,8 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     else:
         bc_losses = trainer.pretrain_bc()
         trainer.history.append({"bc_final_loss": bc_losses[-1]} if bc_losses else {})
-    trainer.train()
+    if cfg.algo.get("adversarial", True):
+        trainer.train()
     trainer.save_checkpoint(run_dir / "checkpoint.pt")
     train_time = time.perf_counter() - t0
 

@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -35,6 +33,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose, Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from infogail_trl._atomic import atomic_write_text
 from infogail_trl.experts.circles import DEFAULT_CIRCLE_MODES, CircleMode
 from infogail_trl.transforms.latent_code import LatentCode
 
@@ -767,19 +766,6 @@ def _jsonable(value: Any, where: str = "metrics") -> Any:
     raise TypeError(f"write_report: {where} is not JSON-serialisable ({type(value).__name__})")
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _cell(value: Any) -> str:
     if value is None:
         return "–"
@@ -819,7 +805,7 @@ def write_report(
         raise KeyError(f"write_report: metrics lack the required keys {missing}")
     clean = _jsonable(dict(metrics))
     run_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write(run_dir / "metrics.json", json.dumps(clean, indent=2, allow_nan=False) + "\n")
+    atomic_write_text(run_dir / "metrics.json", json.dumps(clean, indent=2, allow_nan=False) + "\n")
 
     lines = [f"# {title}", "", "## Metrics", "", "| metric | value |", "|---|---|"]
     ordered = list(REQUIRED_METRICS) + [k for k in clean if k not in REQUIRED_METRICS]
@@ -840,5 +826,5 @@ def write_report(
     if config_yaml:
         lines += ["## Config", "", "```yaml", config_yaml.rstrip("\n"), "```", ""]
     report = run_dir / "report.md"
-    _atomic_write(report, "\n".join(lines))
+    atomic_write_text(report, "\n".join(lines))
     return report

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -34,6 +33,7 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from infogail_trl._atomic import atomic_write
 from infogail_trl.modules.posterior import Posterior
 from infogail_trl.objectives.bc import bc_pretrain
 from infogail_trl.objectives.infogail_loss import InfoGAILLoss
@@ -456,7 +456,7 @@ class InfoGAILTrainer:
             "generated_buffer": self.generated_buffer.state_dict(),
             "rng": {
                 "torch": torch.get_rng_state(),
-                "latent": self.latent._generator.get_state(),
+                "latent": self.latent.generator.get_state(),
                 "env": _env_generators_state(self.env),
             },
         }
@@ -484,25 +484,14 @@ class InfoGAILTrainer:
         # The collector resets every env at the start of each batch, so restoring the RNG
         # states makes the next batch the one an uninterrupted run would have collected.
         torch.set_rng_state(state["rng"]["torch"])
-        self.latent._generator.set_state(state["rng"]["latent"])
+        self.latent.generator.set_state(state["rng"]["latent"])
         _set_env_generators_state(self.env, state["rng"]["env"])
         self.collector.update_policy_weights_()
 
     def save_checkpoint(self, path: str | os.PathLike) -> Path:
         """Write the state atomically (temp file in the same folder, then ``os.replace``)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(self.state_dict(), f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        state = self.state_dict()
+        return atomic_write(path, lambda f: torch.save(state, f))
 
     def load_checkpoint(self, path: str | os.PathLike) -> None:
         """Restore a checkpoint written by :meth:`save_checkpoint`."""
@@ -524,7 +513,7 @@ def _env_generators(env: EnvBase) -> list[torch.Generator]:
     base = env
     while hasattr(base, "base_env"):
         base = base.base_env
-    gen = getattr(base, "_generator", None)
+    gen = getattr(base, "generator", None)
     return [gen] if isinstance(gen, torch.Generator) else []
 
 

@@ -42,9 +42,9 @@ def _parser(env: str) -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="the .mcap file to write")
     parser.add_argument(
         "--compression",
-        choices=["zstd", "lz4", "none"],
-        default="zstd",
-        help="chunk compression (default: zstd)",
+        choices=["auto", "zstd", "lz4", "none"],
+        default="auto",
+        help="chunk compression (default: auto = lz4 for camera frames, zstd otherwise)",
     )
     parser.add_argument(
         "--chunk-size", type=int, default=1 << 20, help="chunk size in bytes (default: 1 MiB)"
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     modes = ", ".join(f"{name or label}: {n}" for (label, name), n in sorted(info.modes.items()))
     print(
         f"wrote {path}: {info.episodes} episodes, {info.steps} steps, "
-        f"{info.file_size / 1e6:.2f} MB ({args.compression}); modes {modes}"
+        f"{info.file_size / 1e6:.2f} MB ({', '.join(info.compressions)}); modes {modes}"
     )
     return 0
 

@@ -117,7 +117,7 @@ def record_demos(
     path: str | os.PathLike[str],
     *,
     env: str,
-    compression: Compression = "zstd",
+    compression: Compression = "auto",
     chunk_size: int = 1 << 20,
     atomic: bool = False,
     overwrite: bool = False,
@@ -233,7 +233,7 @@ def ensure_circles_demos(
     horizon: int,
     speed: float,
     seed: int,
-    compression: Compression = "zstd",
+    compression: Compression = "auto",
 ) -> Path:
     """The path of a circles-expert demonstration file with this config, generated if absent.
 

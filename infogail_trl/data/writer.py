@@ -26,7 +26,7 @@ from infogail_trl.data import format as fmt
 
 __all__ = ["DemoWriter", "Compression"]
 
-Compression = Literal["zstd", "lz4", "none"]
+Compression = Literal["auto", "zstd", "lz4", "none"]
 ImageLayout = Literal["CHW", "HWC", "HW"]
 
 _COMPRESSION = {
@@ -34,6 +34,7 @@ _COMPRESSION = {
     "lz4": CompressionType.LZ4,
     "none": CompressionType.NONE,
 }
+_AUTO_LZ4_BYTES = 4096  # "auto" picks lz4 when a step holds this many uint8 bytes (frames)
 _RESERVED_METADATA = ("format_version", "project", "project_version", "step_duration_ns")
 _METADATA_TYPES: dict[str, tuple[type, ...]] = {
     "env_id": (str,),
@@ -93,7 +94,11 @@ class DemoWriter:
             (str), ``env_config`` (dict), ``seed`` (int), ``expert`` (str or dict),
             ``mode_names`` (list of str, indexed by mode label). ``format_version``,
             ``project``, ``project_version`` and ``step_duration_ns`` are set by the writer.
-        compression: chunk compression, ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+        compression: chunk compression: ``"zstd"``, ``"lz4"``, ``"none"``, or ``"auto"``
+            (default): ``"lz4"`` when a step holds at least 4 KiB of uint8 data (camera frames,
+            where zstd decompression would bound reading speed), else ``"zstd"`` (smallest
+            files). ``"auto"`` decides at the first episode (the file's header and metadata
+            are written then); the others at once. See ``docs/demo_format.md``, section 6.
         chunk_size: a chunk is closed once it holds more than this many bytes (and always at
             episode boundaries).
         image_keys: keys written as Foxglove images too: ``None`` picks every uint8 leaf named
@@ -128,7 +133,7 @@ class DemoWriter:
         path: str | os.PathLike[str],
         *,
         metadata: Mapping[str, Any] | None = None,
-        compression: Compression = "zstd",
+        compression: Compression = "auto",
         chunk_size: int = 1 << 20,
         image_keys: Sequence[str | tuple[str, ...]]
         | Mapping[str | tuple[str, ...], ImageLayout]
@@ -137,10 +142,10 @@ class DemoWriter:
         fsync: bool = False,
         overwrite: bool = False,
     ) -> None:
-        if compression not in _COMPRESSION:
+        if compression != "auto" and compression not in _COMPRESSION:
             raise ValueError(
-                f"DemoWriter: compression must be one of {sorted(_COMPRESSION)}, "
-                f"got {compression!r}"
+                "DemoWriter: compression must be 'auto', "
+                f"{', '.join(repr(c) for c in _COMPRESSION)}, got {compression!r}"
             )
         if not isinstance(chunk_size, int) or chunk_size < 1:
             raise ValueError(f"DemoWriter: chunk_size must be a positive int, got {chunk_size!r}")
@@ -163,33 +168,19 @@ class DemoWriter:
         self.path = os.fspath(path)
         self.compression = compression
         self._file = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115
-        try:
-            self._mcap = Writer(
-                self._file,
-                chunk_size=chunk_size,
-                compression=_COMPRESSION[compression],
-                enable_crcs=True,
-                enable_data_crcs=True,
-            )
-            self._mcap.start(
-                profile="", library=f"infogail-trl/{infogail_trl.__version__} {LIBRARY_IDENTIFIER}"
-            )
-            self._mcap.add_metadata(fmt.METADATA_NAME, fmt.encode_metadata(self._metadata))
-            schema_id = self._mcap.register_schema(
-                fmt.EPISODE_SCHEMA_NAME, "jsonschema", json.dumps(fmt.EPISODE_SCHEMA).encode()
-            )
-            self._episode_channel = self._mcap.register_channel(
-                fmt.EPISODE_TOPIC, "json", schema_id, {"format_version": str(fmt.FORMAT_VERSION)}
-            )
-            self._sync()
-        except BaseException:
-            self._file.close()
-            raise
+        self._mcap: Writer | None = None
+        if compression != "auto":  # else: started by the first episode, once its keys are known
+            try:
+                self._start(compression)
+            except BaseException:
+                self._file.close()
+                raise
         self._channels: list[_Channel] | None = None
         self._closed = False
         self._tick = 0  # global step counter: log_time = tick * step_duration_ns
         self._next_episode = 0
-        self._open: int | None = None  # index of the episode in progress
+        self._open: int | None = None  # index of the episode in progress (its start written)
+        self._pending: tuple[int, int | None] | None = None  # begin_episode(): (index, mode)
         self._open_mode: int | None = None
         self._mode_from_data = False
         self._open_steps = 0
@@ -197,6 +188,28 @@ class DemoWriter:
         self._image_bytes = 0
         self._committed = 0
         self.steps_written = 0
+
+    def _start(self, compression: str) -> None:
+        """Create the MCAP writer: header, metadata record and episode channel, flushed."""
+        self.compression = compression
+        self._mcap = Writer(
+            self._file,
+            chunk_size=self._chunk_size,
+            compression=_COMPRESSION[compression],
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._mcap.start(
+            profile="", library=f"infogail-trl/{infogail_trl.__version__} {LIBRARY_IDENTIFIER}"
+        )
+        self._mcap.add_metadata(fmt.METADATA_NAME, fmt.encode_metadata(self._metadata))
+        schema_id = self._mcap.register_schema(
+            fmt.EPISODE_SCHEMA_NAME, "jsonschema", json.dumps(fmt.EPISODE_SCHEMA).encode()
+        )
+        self._episode_channel = self._mcap.register_channel(
+            fmt.EPISODE_TOPIC, "json", schema_id, {"format_version": str(fmt.FORMAT_VERSION)}
+        )
+        self._sync()
 
     # ------------------------------------------------------------------ public API
     @property
@@ -215,9 +228,9 @@ class DemoWriter:
         ``"mode"`` entry, if there is one.
         """
         self._check_usable()
-        if self._open is not None:
+        if self._in_progress is not None:
             raise RuntimeError(
-                f"DemoWriter({self.path}): episode {self._open} is in progress (add_step); "
+                f"DemoWriter({self.path}): episode {self._in_progress} is in progress; "
                 "call end_episode() or discard_episode() before write_episode()"
             )
         td = episode
@@ -239,11 +252,19 @@ class DemoWriter:
         return self._end()
 
     def begin_episode(self, *, mode: int | None = None) -> int:
-        """Start an episode explicitly (``add_step`` does it by itself); returns its index."""
+        """Start an episode explicitly, with its mode label (``add_step`` starts one by itself).
+
+        Returns the episode's index. Its start record is written with its first step.
+        """
         self._check_usable()
-        if self._open is not None:
-            raise RuntimeError(f"DemoWriter({self.path}): episode {self._open} is in progress")
-        return self._begin(mode, mode_from_data=False)
+        if self._in_progress is not None:
+            raise RuntimeError(
+                f"DemoWriter({self.path}): episode {self._in_progress} is in progress"
+            )
+        self._mode_name_of(mode)  # checks the label now
+        self._pending = (self._next_episode, None if mode is None else int(mode))
+        self._next_episode += 1
+        return self._pending[0]
 
     def add_step(self, step: TensorDictBase) -> None:
         """Append one step (batch ``[]`` or ``[1]``) to the episode in progress (or start one)."""
@@ -259,7 +280,11 @@ class DemoWriter:
         leaves = self._leaves(td)
         self._validate_leaves(leaves, batch_dims=0)
         if self._open is None:
-            self._begin(self._mode_of(td, per_step=True), mode_from_data=True)
+            if self._pending is not None:
+                index, mode = self._pending
+                self._begin(mode, mode_from_data=False, index=index)
+            else:
+                self._begin(self._mode_of(td, per_step=True), mode_from_data=True)
         elif self._mode_from_data:
             mode = self._mode_of(td, per_step=True)
             if mode != self._open_mode:
@@ -274,11 +299,11 @@ class DemoWriter:
     def end_episode(self) -> int:
         """Commit the episode in progress (flushed to the OS); returns its index."""
         self._check_usable()
-        if self._open is None:
+        if self._in_progress is None:
             raise RuntimeError(f"DemoWriter({self.path}): no episode in progress")
-        if self._open_steps == 0:
+        if self._open is None:
             raise ValueError(
-                f"DemoWriter({self.path}): episode {self._open} has no steps; "
+                f"DemoWriter({self.path}): episode {self._in_progress} has no steps; "
                 "discard_episode() it instead"
             )
         return self._end()
@@ -286,22 +311,37 @@ class DemoWriter:
     def discard_episode(self, reason: str = "discarded") -> None:
         """Drop the episode in progress: an ``abort`` record tells readers to skip it."""
         self._check_usable()
-        if self._open is None:
+        if self._in_progress is None:
             raise RuntimeError(f"DemoWriter({self.path}): no episode in progress")
+        if self._open is None:  # begun, but nothing written yet
+            self._pending = None
+            return
         self._abort(reason)
+
+    @property
+    def _in_progress(self) -> int | None:
+        """Index of the episode in progress (begun or with steps), if any."""
+        if self._open is not None:
+            return self._open
+        return None if self._pending is None else self._pending[0]
 
     def close(self) -> None:
         """Finish the file (summary and footer). An episode still in progress is discarded."""
         if self._closed:
             return
         try:
-            if self._open is not None:
+            if self._in_progress is not None:
                 warnings.warn(
-                    f"DemoWriter({self.path}): episode {self._open} ({self._open_steps} steps) "
-                    "was never ended and is discarded",
+                    f"DemoWriter({self.path}): episode {self._in_progress} "
+                    f"({self._open_steps if self._open is not None else 0} steps) was never "
+                    "ended and is discarded",
                     stacklevel=2,
                 )
-                self._abort("writer closed before end_episode()")
+                if self._open is not None:
+                    self._abort("writer closed before end_episode()")
+                self._pending = None
+            if self._mcap is None:
+                self._start("zstd")
             self._mcap.finish()
             self._sync(force_fsync=self._fsync)
         finally:
@@ -312,11 +352,13 @@ class DemoWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None and self._open is not None and not self._closed:
-            try:
-                self._abort(f"{exc_type.__name__}: {exc}")
-            except Exception:  # the original exception matters more
-                pass
+        if exc_type is not None and not self._closed:
+            self._pending = None
+            if self._open is not None:
+                try:
+                    self._abort(f"{exc_type.__name__}: {exc}")
+                except Exception:  # the original exception matters more
+                    pass
         self.close()
 
     def __repr__(self) -> str:
@@ -460,6 +502,9 @@ class DemoWriter:
                     )
             plan.append((key, dtype, shape, nbytes, layout))
         # everything is checked: register the channels (nothing is written before this point)
+        if self._mcap is None:  # "auto": lz4 for image-sized uint8 data, zstd otherwise
+            uint8_bytes = sum(nb for _k, dt, _s, nb, _l in plan if dt == "uint8")
+            self._start("lz4" if uint8_bytes >= _AUTO_LZ4_BYTES else "zstd")
         image_schema: int | None = None
         channels: list[_Channel] = []
         for key, dtype, shape, nbytes, layout in plan:
@@ -504,28 +549,32 @@ class DemoWriter:
         t = tick * self._step_ns
         self._mcap.add_message(self._episode_channel, t, data, t, sequence=record["episode"])
 
-    def _begin(self, mode: int | None, *, mode_from_data: bool) -> int:
-        mode_name = None
-        if mode is not None:
-            mode = int(mode)
-            if self._mode_names is not None:
-                if not 0 <= mode < len(self._mode_names):
-                    raise ValueError(
-                        f"DemoWriter: mode {mode} has no name in metadata['mode_names'] "
-                        f"({len(self._mode_names)} names)"
-                    )
-                mode_name = self._mode_names[mode]
-        episode = self._next_episode
+    def _mode_name_of(self, mode: int | None) -> str | None:
+        if mode is None or self._mode_names is None:
+            return None
+        if not 0 <= int(mode) < len(self._mode_names):
+            raise ValueError(
+                f"DemoWriter: mode {mode} has no name in metadata['mode_names'] "
+                f"({len(self._mode_names)} names)"
+            )
+        return self._mode_names[int(mode)]
+
+    def _begin(self, mode: int | None, *, mode_from_data: bool, index: int | None = None) -> int:
+        mode = None if mode is None else int(mode)
+        mode_name = self._mode_name_of(mode)
+        if index is None:
+            index = self._next_episode
+            self._next_episode += 1
         self._event(
-            {"event": "start", "episode": episode, "mode": mode, "mode_name": mode_name},
+            {"event": "start", "episode": index, "mode": mode, "mode_name": mode_name},
             self._tick,
         )
         self._mcap.flush()  # the start record is on disk: a crash now is accounted for
-        self._next_episode += 1
-        self._open, self._open_mode, self._mode_name = episode, mode, mode_name
+        self._pending = None
+        self._open, self._open_mode, self._mode_name = index, mode, mode_name
         self._mode_from_data = mode_from_data
         self._open_steps = 0
-        return episode
+        return index
 
     def _write_steps(self, data, length: int, leaves) -> None:
         episode = self._open

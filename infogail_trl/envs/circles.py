@@ -90,6 +90,11 @@ class CirclesEnv(EnvBase):
             device=self.device,
         )
 
+    @property
+    def generator(self) -> torch.Generator:
+        """The generator of the start-position noise (its state is part of a checkpoint)."""
+        return self._generator
+
     def _set_seed(self, seed: int | None) -> int | None:
         self._generator.manual_seed(0 if seed is None else int(seed))
         return seed

@@ -32,7 +32,9 @@ model:
   bounded: false
 
 eval:
-  episodes_per_code: 10
+  episodes_per_code: 30
+  # sampled rollouts: a code that does not select a mode shows as a mixture (code consistency)
+  deterministic: false
   rollouts_during_training: false
 
 logger:

@@ -217,34 +217,55 @@ def build_trainer(
     )
 
 
+def evaluate_policy(
+    cfg: DictConfig,
+    *,
+    policy: ProbabilisticActor,
+    posterior: Posterior | None,
+    expert: TensorDictBase,
+    return_positions: bool = False,
+) -> dict[str, Any]:
+    """Posterior accuracy on ``expert`` and per-code rollout metrics, as ``cfg.eval`` says.
+
+    Rollouts sample the policy (``eval.deterministic=false``, the default): a code that does
+    not select a mode then shows as a mixture of modes, which is what code consistency measures.
+    """
+    from infogail_trl import evaluation
+
+    settings = cfg.get("eval", {})
+    eval_latent = build_latent(cfg)
+    return evaluation.evaluate_circles(
+        policy=policy,
+        posterior=posterior,
+        env_factory=env_factory(cfg, eval_latent),
+        latent=eval_latent,
+        expert=expert,
+        modes=DEFAULT_CIRCLE_MODES,
+        episodes_per_code=int(settings.get("episodes_per_code", 30)),
+        steps=int(cfg.env.horizon),
+        seed=int(cfg.get("seed", 0)),
+        deterministic=bool(settings.get("deterministic", False)),
+        return_positions=return_positions,
+    )
+
+
 def make_evaluate_fn(
     cfg: DictConfig, *, expert: TensorDictBase, full: bool = False
 ) -> Callable[[InfoGAILTrainer], dict]:
     """``fn(trainer) -> metrics``: posterior accuracy, and (``full``) per-code rollout metrics."""
     from infogail_trl import evaluation
 
-    episodes = int(cfg.get("eval", {}).get("episodes_per_code", 10))
-    eval_latent = build_latent(cfg)
-
     def evaluate_fn(trainer: InfoGAILTrainer) -> dict:
-        acc, _ = evaluation.posterior_accuracy(trainer.posterior, expert)
-        metrics: dict[str, Any] = {"posterior_accuracy": acc}
         if full or cfg.get("eval", {}).get("rollouts_during_training", False):
-            metrics.update(
-                evaluation.evaluate_circles(
-                    policy=trainer.policy,
-                    posterior=trainer.posterior,
-                    env_factory=env_factory(cfg, eval_latent),
-                    latent=eval_latent,
-                    expert=expert,
-                    modes=DEFAULT_CIRCLE_MODES,
-                    episodes_per_code=episodes,
-                    steps=int(cfg.env.horizon),
-                    seed=int(cfg.get("seed", 0)),
-                    return_positions=full,
-                )
+            return evaluate_policy(
+                cfg,
+                policy=trainer.policy,
+                posterior=trainer.posterior,
+                expert=expert,
+                return_positions=full,
             )
-        return metrics
+        acc, _ = evaluation.posterior_accuracy(trainer.posterior, expert)
+        return {"posterior_accuracy": acc}
 
     return evaluate_fn
 

@@ -305,10 +305,12 @@ class InfoGAILTrainer:
         return stats
 
     def update_posterior(self) -> dict[str, float]:
-        """``posterior_steps`` Adam steps of Q on generated pairs (skipped when lambda_info=0)."""
+        """``posterior_steps`` Adam steps of Q on generated pairs.
+
+        With ``lambda_info = 0`` (GAIL) Q is still fit, as a probe of how identifiable the codes
+        are from behaviour (its posterior accuracy is reported); it never enters the reward.
+        """
         stats: dict[str, float] = {}
-        if self.config.lambda_info == 0:
-            return stats
         for _ in range(self.config.posterior_steps):
             sample = self.generated_buffer.sample(self.config.posterior_batch_size)
             out = self.loss.posterior_loss(sample)

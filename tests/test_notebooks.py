@@ -96,7 +96,7 @@ def test_circles_notebook_runs(executed_circles: tuple[nbformat.NotebookNode, Pa
     # the evaluation printed its metrics, with sane values
     acc = re.search(r"posterior accuracy: ([0-9.]+) \(code -> mode \[(.*?)\]\)", text)
     assert acc, text[-2000:]
-    assert 1 / 3 <= float(acc.group(1)) <= 1.0
+    assert 0.33 <= float(acc.group(1)) <= 1.0  # best matching: never below 1/3
     assert sorted(int(m) for m in acc.group(2).split(",")) == [0, 1, 2]
     modes = re.search(r"modes reproduced: (\d) of 3", text)
     assert modes and 0 <= int(modes.group(1)) <= 3

@@ -70,15 +70,20 @@ def test_expert_mode_labels_are_never_used(demos):
     assert "mode" not in trainer.expert_buffer.sample().keys()
 
 
-def test_gail_skips_the_posterior(demos):
-    trainer = small_trainer(demos, "algo=gail")
-    assert trainer.config.lambda_info == 0
-    before = [p.clone() for p in trainer.posterior.parameters()]
-    trainer.train_iteration()
-    assert all(
-        torch.equal(a, b) for a, b in zip(before, trainer.posterior.parameters(), strict=True)
+def test_gail_fits_the_posterior_as_a_probe_only(demos):
+    gail = small_trainer(demos, "algo=gail")
+    assert gail.config.lambda_info == 0
+    before = [p.clone() for p in gail.posterior.parameters()]
+    batch = gail.collect()
+    gail.extend_generated(batch)
+    gail.update_critic()
+    gail.update_posterior()
+    assert any(
+        not torch.equal(a, b) for a, b in zip(before, gail.posterior.parameters(), strict=True)
     )
-    assert "reward_info" not in trainer.history[-1]
+    stats = gail.compute_rewards(batch)
+    assert "reward_info" not in stats  # Q is not in GAIL's reward
+    assert stats["reward"] == pytest.approx(stats["reward_critic"])
 
 
 def test_replay_buffer_switch(demos):

@@ -33,21 +33,19 @@ def evaluate_run(
 ) -> dict:
     """Recompute a run's metrics from its checkpoint and rewrite its report; returns them."""
     from infogail_trl import evaluation
-    from infogail_trl.experiment import build_latent, load_run
+    from infogail_trl.experiment import evaluate_policy, load_run
 
     run = load_run(run_dir)
     cfg = run.config
-    expert = run.expert()
-    eval_latent = build_latent(cfg)
-    metrics = evaluation.evaluate_circles(
+    if episodes_per_code is not None:
+        cfg.eval.episodes_per_code = int(episodes_per_code)
+    if seed is not None:
+        cfg.seed = int(seed)
+    metrics = evaluate_policy(
+        cfg,
         policy=run.policy,
-        posterior=None if cfg.algo.name == "bc" else run.posterior,
-        env_factory=run.env_factory_for(eval_latent),
-        latent=eval_latent,
-        expert=expert,
-        episodes_per_code=int(episodes_per_code or cfg.eval.episodes_per_code),
-        steps=int(cfg.env.horizon),
-        seed=int(cfg.seed if seed is None else seed),
+        posterior=run.posterior if cfg.algo.get("adversarial", True) else None,
+        expert=run.expert(),
         return_positions=True,
     )
     positions, code_index = metrics.pop("positions"), metrics.pop("code_index")

@@ -20,7 +20,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from infogail_trl.experiment import build_trainer, load_expert_demos, make_evaluate_fn
+from infogail_trl.experiment import build_trainer, evaluate_policy, load_expert_demos
 
 __all__ = ["CONFIG_DIR", "main", "run_training"]
 
@@ -68,9 +68,13 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     trainer.save_checkpoint(run_dir / "checkpoint.pt")
     train_time = time.perf_counter() - t0
 
-    metrics = make_evaluate_fn(cfg, expert=expert_with_modes, full=True)(trainer)
-    if cfg.algo.name == "bc":  # BC trains no posterior
-        metrics["posterior_accuracy"] = None
+    metrics = evaluate_policy(
+        cfg,
+        policy=trainer.policy,
+        posterior=trainer.posterior if cfg.algo.get("adversarial", True) else None,
+        expert=expert_with_modes,
+        return_positions=True,
+    )
     metrics.update(
         {
             "name": str(cfg.name),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import threading
 import warnings
 
 import numpy as np
@@ -16,6 +17,7 @@ from infogail_trl.data import (
     FORMAT_VERSION,
     DemoSchemaError,
     DemoWriter,
+    _scan,
     count_demo_steps,
     demo_info,
     demo_replay_buffer,
@@ -299,3 +301,66 @@ def test_replay_buffer_holds_exactly_the_selected_steps(tmp_path, storage):
     assert set(batch["episode"].tolist()) <= {0, 2, 3, 5}
     with pytest.raises(ValueError, match="no step matches"):
         demo_replay_buffer(path, batch_size=2, modes=[1], episodes=[0])
+
+
+def test_auto_compression_picks_lz4_for_frames_and_zstd_otherwise(tmp_path):
+    frames = TensorDict(
+        pixels=torch.zeros(2, 3, 32, 48, dtype=torch.uint8), aux=torch.zeros(2, 3), batch_size=[2]
+    )
+    vectors = _episode(2, seed=0)  # 3x6x8 pixels: 144 bytes per step, not camera-sized
+    for name, td, expected in (("frames", frames, "lz4"), ("vectors", vectors, "zstd")):
+        path = tmp_path / f"{name}.mcap"
+        with DemoWriter(path) as w:
+            assert w.compression == "auto"
+            w.write_episode(td)
+            assert w.compression == expected
+        assert demo_info(path).compressions == [expected]
+        assert torch.equal(load_demos(path)["pixels"], td["pixels"])
+    with DemoWriter(tmp_path / "empty.mcap") as w:
+        pass
+    info = demo_info(tmp_path / "empty.mcap", verify=True)
+    assert (info.episodes, info.truncated, info.keys) == (0, False, {})
+
+
+def test_begin_episode_labels_and_discard_before_any_step(tmp_path):
+    path = tmp_path / "begin.mcap"
+    with DemoWriter(path, metadata={"mode_names": ["a", "b", "c"]}) as w:
+        assert w.begin_episode(mode=2) == 0
+        w.discard_episode()  # nothing was written for it
+        assert w.begin_episode(mode=1) == 1
+        with pytest.raises(ValueError, match="no steps"):
+            w.end_episode()
+        for step in _episode(3, seed=0).exclude("mode").unbind(0):
+            w.add_step(step)
+        assert w.end_episode() == 1
+        with pytest.raises(ValueError, match="mode 7 has no name"):
+            w.begin_episode(mode=7)
+    (episode,) = list(iter_episodes(path))
+    assert episode["episode"].tolist() == [1, 1, 1]
+    assert demo_info(path).modes == {(1, "b"): 1}
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_big_chunks_are_decoded_by_worker_threads(tmp_path, monkeypatch, compression):
+    g = torch.Generator().manual_seed(0)
+    td = TensorDict(
+        pixels=torch.randint(0, 4, (40, 3, 110, 200), generator=g, dtype=torch.uint8),
+        action=torch.randn(40, 3, generator=g),
+        batch_size=[40],
+    )
+    path = tmp_path / "big.mcap"
+    with DemoWriter(path, compression=compression) as w:
+        w.write_episode(td)
+        w.write_episode(td[:5])
+    threads = []
+    decode = _scan.RecordScanner._decode
+
+    def spy(self, job):
+        threads.append(threading.current_thread().name)
+        return decode(self, job)
+
+    monkeypatch.setattr(_scan.RecordScanner, "_decode", spy)
+    loaded = load_demos(path)
+    assert torch.equal(loaded["pixels"], torch.cat([td["pixels"], td["pixels"][:5]]))
+    assert any(name.startswith("mcap-read") for name in threads)
+    assert any(not name.startswith("mcap-read") for name in threads)  # small chunks inline

@@ -43,9 +43,15 @@ from infogail_trl.transforms.latent_code import LatentCode
 from infogail_trl.transforms.posterior_reward import PosteriorReward
 from infogail_trl.transforms.reward_augmentation import RewardAugmentation
 
-__all__ = ["InfoGAILTrainer", "TrainerConfig", "POLICY_OPTIMIZERS"]
+__all__ = ["HOOKS", "InfoGAILTrainer", "TrainerConfig", "POLICY_OPTIMIZERS"]
 
 POLICY_OPTIMIZERS = ("trpo", "ppo")
+# hook name -> what the hook is called with
+HOOKS = {
+    "after_collect": "(trainer, batch): may inspect or edit the batch before any update",
+    "after_rewards": "(trainer, batch): the rewards the policy step will see are written",
+    "after_iteration": "(trainer, stats): the iteration's statistics, before they are logged",
+}
 _GENERATED_KEYS = ("observation", "aux", "features", "pixels", "action", "latent")
 
 
@@ -166,6 +172,7 @@ class InfoGAILTrainer:
         self.evaluate_fn = evaluate_fn
         self.iteration = 0
         self.frames = 0
+        self._hooks: dict[str, list[Callable[..., Any]]] = {name: [] for name in HOOKS}
         self.history: list[dict[str, float]] = []
         torch.manual_seed(config.seed)
         latent.manual_seed(config.seed)
@@ -239,6 +246,16 @@ class InfoGAILTrainer:
                 loss_critic_type="l2",
             )
             self.ppo_optim = torch.optim.Adam(self.ppo_loss.parameters(), lr=config.ppo_lr)
+
+    def register_hook(self, name: str, fn: Callable[..., Any]) -> None:
+        """Call ``fn`` at point ``name`` of every iteration (see :data:`HOOKS`)."""
+        if name not in HOOKS:
+            raise ValueError(f"register_hook: unknown hook {name!r}; expected one of {list(HOOKS)}")
+        self._hooks[name].append(fn)
+
+    def _run_hooks(self, name: str, *args: Any) -> None:
+        for fn in self._hooks[name]:
+            fn(self, *args)
 
     # ------------------------------------------------------------------ the iteration, step by step
     def _check_expert(self, expert: TensorDictBase) -> None:
@@ -388,11 +405,13 @@ class InfoGAILTrainer:
         """One full iteration; returns its statistics (also logged)."""
         t0 = time.perf_counter()
         batch = self.collect()
+        self._run_hooks("after_collect", batch)
         self.extend_generated(batch)
         stats: dict[str, float] = {}
         stats.update(self.update_critic())
         stats.update(self.update_posterior())
         stats.update(self.compute_rewards(batch))
+        self._run_hooks("after_rewards", batch)
         stats.update(self.update_policy(batch))
         self.iteration += 1
         stats["iteration"] = self.iteration
@@ -407,6 +426,7 @@ class InfoGAILTrainer:
                         if isinstance(v, (int, float)) and v is not None
                     }
                 )
+        self._run_hooks("after_iteration", stats)
         self._log(stats)
         self.history.append(stats)
         if self.run_dir is not None and self.config.checkpoint_every > 0:

@@ -202,3 +202,20 @@ def test_same_seed_same_result_different_seed_differs(demos):
     for key in ("loss_critic", "loss_posterior", "reward", "loss_value"):
         assert a[key] == b[key], key
     assert a["reward"] != c["reward"]
+
+
+def test_hooks_see_each_iteration(demos):
+    trainer = small_trainer(demos)
+    seen = []
+    trainer.register_hook("after_collect", lambda t, batch: seen.append(("collect", batch.shape)))
+    trainer.register_hook(
+        "after_rewards",
+        lambda t, batch: seen.append(("rewards", "env_reward" in batch["next"].keys())),
+    )
+    trainer.register_hook(
+        "after_iteration", lambda t, stats: seen.append(("iteration", stats["iteration"]))
+    )
+    trainer.train_iteration()
+    assert seen == [("collect", (8, 128)), ("rewards", True), ("iteration", 1)]
+    with pytest.raises(ValueError, match="unknown hook"):
+        trainer.register_hook("before_everything", print)

@@ -7,8 +7,7 @@ from collections.abc import Sequence
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
-from infogail_trl.modules.networks import StateBody
-from infogail_trl.modules.policy import _state_shape
+from infogail_trl.modules.networks import state_body
 
 __all__ = ["make_critic"]
 
@@ -39,14 +38,18 @@ def make_critic(
         ...              batch_size=[4]))["critic_score"].shape
         torch.Size([4, 1])
     """
-    body = StateBody(
-        state_shape=_state_shape(observation_dim, observation_shape),
-        extra_dims=([aux_dim] if aux_dim else []) + [action_dim],
+    body, in_keys = state_body(
+        observation_dim=observation_dim,
+        observation_shape=observation_shape,
+        aux_dim=aux_dim,
+        observation_key=observation_key,
+        aux_key=aux_key,
+        input_key=action_key,
+        input_dim=action_dim,
         out_dim=1,
         hidden=hidden,
         activation=activation,
         conv_channels=conv_channels,
         conv_strides=conv_strides,
     )
-    in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [action_key]
     return TensorDictModule(body, in_keys=in_keys, out_keys=[out_key])

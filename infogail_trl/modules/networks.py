@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+from tensordict.utils import NestedKey
 from torch import nn
 
 __all__ = ["ACTIVATIONS", "StateBody", "activation_class", "scale_uint8"]
@@ -124,3 +125,37 @@ class StateBody(nn.Module):
         h = self.trunk(state.reshape(-1, *self.state_shape).float())
         h = torch.cat([h, *(v.reshape(-1, v.shape[-1]).to(h.dtype) for v in vectors)], dim=-1)
         return self.mlp(h).reshape(*lead, self.out_dim)
+
+
+def state_body(
+    *,
+    observation_dim: int | None,
+    observation_shape: Sequence[int] | None,
+    aux_dim: int,
+    observation_key: NestedKey,
+    aux_key: NestedKey,
+    input_key: NestedKey,
+    input_dim: int,
+    out_dim: int,
+    **body_kwargs,
+) -> tuple[StateBody, list[NestedKey]]:
+    """The body of ``f(s, [aux], x)`` and its in_keys, shared by the four network builders.
+
+    ``s`` is a vector (``observation_dim``) or an image / feature map (``observation_shape``);
+    ``x`` is the code (policy, value) or the action (critic, posterior).
+    """
+    if (observation_dim is None) == (observation_shape is None):
+        raise ValueError("give exactly one of observation_dim (vector) or observation_shape")
+    state_shape = (
+        (int(observation_dim),)
+        if observation_dim is not None
+        else tuple(int(s) for s in observation_shape)
+    )
+    body = StateBody(
+        state_shape=state_shape,
+        extra_dims=([aux_dim] if aux_dim else []) + [input_dim],
+        out_dim=out_dim,
+        **body_kwargs,
+    )
+    in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [input_key]
+    return body, in_keys

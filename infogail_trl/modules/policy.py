@@ -11,7 +11,7 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import IndependentNormal, TanhNormal
 
-from infogail_trl.modules.networks import StateBody
+from infogail_trl.modules.networks import StateBody, state_body
 
 __all__ = ["GaussianPolicyNet", "make_policy"]
 
@@ -74,18 +74,20 @@ def make_policy(
         >>> td["action"].shape, td["action_log_prob"].shape
         (torch.Size([5, 2]), torch.Size([5]))
     """
-    state_shape = _state_shape(observation_dim, observation_shape)
-    extra = ([aux_dim] if aux_dim else []) + [latent_dim]
-    body = StateBody(
-        state_shape=state_shape,
-        extra_dims=extra,
+    body, in_keys = state_body(
+        observation_dim=observation_dim,
+        observation_shape=observation_shape,
+        aux_dim=aux_dim,
+        observation_key=observation_key,
+        aux_key=aux_key,
+        input_key=latent_key,
+        input_dim=latent_dim,
         out_dim=action_dim,
         hidden=hidden,
         activation=activation,
         conv_channels=conv_channels,
         conv_strides=conv_strides,
     )
-    in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [latent_key]
     net = TensorDictModule(
         GaussianPolicyNet(body, action_dim=action_dim, log_std=log_std, learn_std=learn_std),
         in_keys=in_keys,
@@ -102,9 +104,3 @@ def make_policy(
         distribution_kwargs=dist_kwargs,
         return_log_prob=True,
     )
-
-
-def _state_shape(dim: int | None, shape: Sequence[int] | None) -> tuple[int, ...]:
-    if (dim is None) == (shape is None):
-        raise ValueError("give exactly one of observation_dim (vector) or observation_shape")
-    return (int(dim),) if dim is not None else tuple(int(s) for s in shape)

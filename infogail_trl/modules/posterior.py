@@ -10,8 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from infogail_trl.modules.networks import StateBody
-from infogail_trl.modules.policy import _state_shape
+from infogail_trl.modules.networks import StateBody, state_body
 
 __all__ = ["Posterior", "make_posterior"]
 
@@ -112,16 +111,20 @@ def make_posterior(
         >>> q.log_prob(td).shape
         torch.Size([4])
     """
-    body = StateBody(
-        state_shape=_state_shape(observation_dim, observation_shape),
-        extra_dims=([aux_dim] if aux_dim else []) + [action_dim],
+    body, in_keys = state_body(
+        observation_dim=observation_dim,
+        observation_shape=observation_shape,
+        aux_dim=aux_dim,
+        observation_key=observation_key,
+        aux_key=aux_key,
+        input_key=action_key,
+        input_dim=action_dim,
         out_dim=latent_dim if discrete else 2 * latent_dim,
         hidden=hidden,
         activation=activation,
         conv_channels=conv_channels,
         conv_strides=conv_strides,
     )
-    in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [action_key]
     return Posterior(
         body, in_keys=in_keys, latent_dim=latent_dim, discrete=discrete, latent_key=latent_key
     )

@@ -8,8 +8,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.modules import ValueOperator
 
-from infogail_trl.modules.networks import StateBody
-from infogail_trl.modules.policy import _state_shape
+from infogail_trl.modules.networks import state_body
 
 __all__ = ["make_value"]
 
@@ -39,14 +38,18 @@ def make_value(
         ...              batch_size=[4]))["state_value"].shape
         torch.Size([4, 1])
     """
-    body = StateBody(
-        state_shape=_state_shape(observation_dim, observation_shape),
-        extra_dims=([aux_dim] if aux_dim else []) + [latent_dim],
+    body, in_keys = state_body(
+        observation_dim=observation_dim,
+        observation_shape=observation_shape,
+        aux_dim=aux_dim,
+        observation_key=observation_key,
+        aux_key=aux_key,
+        input_key=latent_key,
+        input_dim=latent_dim,
         out_dim=1,
         hidden=hidden,
         activation=activation,
         conv_channels=conv_channels,
         conv_strides=conv_strides,
     )
-    in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [latent_key]
     return ValueOperator(body, in_keys=in_keys)

@@ -125,7 +125,7 @@ def test_in_env_reward_matches_offline_and_manual(convention):
     critic = env.transform[2].critic
     posterior = env.transform[3].posterior
     d = _score(critic, td)
-    r_d = -d if convention == "wgan" else -torch.log(torch.sigmoid(d))
+    r_d = -d if convention in ("wgan", "gan_logit") else -torch.log(torch.sigmoid(d))
     manual = 2.0 * r_d + 0.5 + 0.3 * _log_q(posterior, td) + 0.7 * 1.5
     torch.testing.assert_close(td["next", "reward"], manual, atol=1e-5, rtol=1e-5)
     assert torch.equal(td["next", "env_reward"], torch.full((4, 2 * HORIZON, 1), 1.5))

@@ -144,15 +144,15 @@ def test_save_checkpoint_is_atomic(demos, tmp_path, monkeypatch):
 
 def test_short_run_learns_codes_well_above_chance():
     torch.manual_seed(0)
-    demos = collect_circles_demos(episodes_per_mode=10, seed=3)
-    cfg = make_cfg("env.n_envs=32", "trainer.bc_epochs=10", "trainer.iterations=35", "seed=0")
+    demos = collect_circles_demos(episodes_per_mode=20, seed=123)
+    cfg = make_cfg("env.n_envs=32", "trainer.bc_epochs=20", "trainer.iterations=40", "seed=0")
     trainer = build_trainer(cfg, expert=demos, evaluate=False)
     trainer.pretrain_bc()
     start, _ = posterior_accuracy(trainer.posterior, demos)
     trainer.train()
     end, _ = posterior_accuracy(trainer.posterior, demos)
     assert start < 0.55  # chance, under the best code-to-mode matching, is about 0.4
-    assert end > 0.65, f"posterior accuracy on expert pairs only reached {end:.3f}"
+    assert end > 0.7, f"posterior accuracy on expert pairs only reached {end:.3f}"
 
 
 def test_unknown_trainer_option_is_named():

@@ -1,18 +1,22 @@
 """Benchmark: demonstrations in MCAP against torch.save / numpy.savez of the same data.
 
-Data: ``--steps`` steps (default 10,000) of a 3x110x200 uint8 camera frame (a rendered road
-scene: flat colours, lane marks and moving cars, like highway-env's frames; ``--frames noisy``
-adds sensor noise), a 10-float ``aux`` vector and a 3-float ``action``, in episodes of
-``--episode-length`` steps. For each MCAP compression it measures writing (``DemoWriter``,
-Foxglove image channel included), reading (``load_demos``: everything into one TensorDict;
-``iter_episodes``: streaming), the file size against the raw bytes, and the peak memory of the
-streaming read (tracemalloc, in a separate pass); then the same for ``torch.save`` /
-``torch.load`` and ``numpy.savez`` / ``numpy.load``. Every file is read right after it is written
-(page cache warm for all of them alike); read times are the best of ``--repeat`` runs (3), as
-the machine may be shared. Ratios are printed against ``numpy.load`` and against
-the ~50 steps/s at which highway-env produces frames on this machine.
+Data: ``--steps`` steps (default 10,000) of a 3x110x200 uint8 camera frame, a 10-float ``aux``
+vector and a 3-float ``action``, in episodes of ``--episode-length`` (200) steps. Two kinds of
+frames (``--frames``, both by default): ``rendered``, a road scene of flat colours, scrolling
+lane marks and moving cars like highway-env's frames, and ``noisy``, the same with +-3 levels of
+sensor noise on every pixel (camera-like: it compresses about 2:1).
 
-Run: ``.venv/bin/python bench/demos.py [--steps 2000] [--compression zstd lz4 none]``.
+For each MCAP compression it measures writing (``DemoWriter``, Foxglove image channel
+included), reading everything into one TensorDict (``load_demos``), streaming episode by
+episode (``iter_episodes``), the file size against the raw bytes, and the peak memory of a
+streaming read (tracemalloc, separate pass); and the same data through ``numpy.savez`` /
+``numpy.load`` and ``torch.save`` / ``torch.load``. Every file is read after it is written (the
+page cache is warm for all formats alike); reads are timed round-robin over the formats,
+``--repeat`` (5) rounds, best time kept, so that load from other processes on a shared machine
+hits every format alike. Ratios are printed against ``numpy.load`` (target: MCAP within 3x)
+and against the ~50 steps/s at which highway-env renders frames here (target: 10x faster).
+
+Run: ``.venv/bin/python bench/demos.py [--steps 2000] [--frames rendered] [--compression lz4]``.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import shutil
 import tempfile
 import time
 import tracemalloc
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -42,7 +47,6 @@ def make_frames(n: int, *, noisy: bool, seed: int = 0) -> np.ndarray:
     grass = np.array([60, 140, 60], np.uint8)[:, None, None]
     road = np.array([100, 100, 100], np.uint8)[:, None, None]
     colours = rng.integers(40, 255, size=(4, 3), dtype=np.uint8)
-    lanes = (30, 55, 80)
     speed = rng.uniform(0.5, 3.0, size=4)
     xs = np.arange(W)
     for i in range(n):
@@ -51,35 +55,41 @@ def make_frames(n: int, *, noisy: bool, seed: int = 0) -> np.ndarray:
         f[:, :12] = grass
         f[:, -12:] = grass
         dash = ((xs + 4 * i) % 40) < 20
-        for y in lanes:
+        for y in (30, 55, 80):
             f[:, y : y + 2, dash] = 255
         for k in range(4):
             x = int((37 * k + speed[k] * i) % (W - 24))
             y = 16 + 25 * k
             f[:, y : y + 12, x : x + 24] = colours[k][:, None, None]
     if noisy:
-        noise = rng.integers(-3, 4, size=frames.shape, dtype=np.int16)
-        frames = np.clip(frames.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        for start in range(0, n, 500):  # in blocks: the int16 copy of everything is large
+            block = frames[start : start + 500].astype(np.int16)
+            block += rng.integers(-3, 4, size=block.shape, dtype=np.int16)
+            frames[start : start + 500] = np.clip(block, 0, 255).astype(np.uint8)
     return frames
 
 
-REPEAT = 3
+def best_times(tasks: dict[str, Callable[[], object]], rounds: int) -> dict[str, float]:
+    """Best wall time of each task over ``rounds`` round-robin rounds."""
+    best = dict.fromkeys(tasks, float("inf"))
+    for _ in range(rounds):
+        for name, fn in tasks.items():
+            gc.collect()
+            t0 = time.perf_counter()
+            out = fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+            del out
+    return best
 
 
-def timed(fn, repeat: int = 1):
-    """(result of the last call, best wall time of ``repeat`` calls)."""
-    best = float("inf")
-    out = None
-    for _ in range(repeat):
-        out = None
-        gc.collect()
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return out, best
+def once(fn: Callable[[], object]) -> float:
+    gc.collect()
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
-def peak_memory(fn) -> int:
+def peak_memory(fn: Callable[[], object]) -> int:
     gc.collect()
     tracemalloc.start()
     try:
@@ -89,23 +99,11 @@ def peak_memory(fn) -> int:
         tracemalloc.stop()
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=10_000)
-    parser.add_argument("--episode-length", type=int, default=200)
-    parser.add_argument("--compression", nargs="+", default=["zstd", "lz4", "none"])
-    parser.add_argument("--chunk-size", type=int, default=1 << 20)
-    parser.add_argument("--frames", choices=["rendered", "noisy"], default="rendered")
-    parser.add_argument("--dir", default=None, help="scratch folder (a temporary one by default)")
-    parser.add_argument("--repeat", type=int, default=REPEAT, help="reads: best of this many")
-    args = parser.parse_args(argv)
-    rep = args.repeat
-
+def run(kind: str, args: argparse.Namespace, scratch: str) -> None:
     n, length = args.steps, args.episode_length
-    frames = make_frames(n, noisy=args.frames == "noisy")
     rng = np.random.default_rng(1)
     arrays = {
-        "pixels": frames,
+        "pixels": make_frames(n, noisy=kind == "noisy"),
         "aux": rng.standard_normal((n, 10), dtype=np.float32),
         "action": rng.uniform(-1, 1, size=(n, 3)).astype(np.float32),
     }
@@ -113,77 +111,92 @@ def main(argv: list[str] | None = None) -> int:
     raw_bytes = sum(v.nbytes for v in arrays.values())
     mb = raw_bytes / 1e6
     print(
-        f"data: {n} steps ({args.frames} 3x{H}x{W} uint8 frames + aux 10 f32 + action 3 f32), "
-        f"episodes of {length}, raw {mb:.1f} MB; torch {torch.__version__}, numpy {np.__version__}"
+        f"\n== {kind} frames: {n} steps (3x{H}x{W} uint8 + aux 10 f32 + action 3 f32), "
+        f"episodes of {length}, raw {mb:.1f} MB"
     )
-    scratch = args.dir or tempfile.mkdtemp(prefix="bench_demos_")
-    os.makedirs(scratch, exist_ok=True)
-    rows: list[tuple[str, float, float, float, float | None, int]] = []
-    try:
-        # ---- baselines
-        npz = os.path.join(scratch, "demo.npz")
-        _, t_w = timed(lambda: np.savez(npz, **arrays))
-        _, t_r = timed(lambda: {k: v for k, v in np.load(npz).items()}, rep)
-        rows.append(("numpy.savez/load", t_w, t_r, os.path.getsize(npz), None, 0))
-        t_numpy = t_r
-        pt = os.path.join(scratch, "demo.pt")
-        _, t_w = timed(lambda: torch.save(tensors, pt))
-        _, t_r = timed(lambda: torch.load(pt), rep)
-        rows.append(("torch.save/load", t_w, t_r, os.path.getsize(pt), None, 0))
+    npz, pt = os.path.join(scratch, "demo.npz"), os.path.join(scratch, "demo.pt")
+    write_s = {
+        "numpy.savez/load": once(lambda: np.savez(npz, **arrays)),
+        "torch.save/load": once(lambda: torch.save(tensors, pt)),
+    }
+    sizes = {"numpy.savez/load": os.path.getsize(npz), "torch.save/load": os.path.getsize(pt)}
+    reads: dict[str, Callable[[], object]] = {
+        "numpy.savez/load": lambda: dict(np.load(npz).items()),
+        "torch.save/load": lambda: torch.load(pt),
+    }
+    streams: dict[str, Callable[[], object]] = {}
+    peaks: dict[str, int] = {}
+    for compression in args.compression:
+        name, path = f"MCAP {compression}", os.path.join(scratch, f"demo-{compression}.mcap")
 
-        # ---- MCAP
-        for compression in args.compression:
-            path = os.path.join(scratch, f"demo-{compression}.mcap")
+        def write(path=path, compression=compression) -> None:
+            with DemoWriter(
+                path, compression=compression, chunk_size=args.chunk_size, overwrite=True
+            ) as w:
+                for start in range(0, n, length):
+                    part = {k: v[start : start + length] for k, v in tensors.items()}
+                    w.write_episode(TensorDict(part, batch_size=[len(part["aux"])]))
 
-            def write(path=path, compression=compression):
-                with DemoWriter(
-                    path, compression=compression, chunk_size=args.chunk_size, overwrite=True
-                ) as w:
-                    for start in range(0, n, length):
-                        stop = min(start + length, n)
-                        w.write_episode(
-                            TensorDict(
-                                {k: v[start:stop] for k, v in tensors.items()},
-                                batch_size=[stop - start],
-                            )
-                        )
+        write_s[name] = once(write)
+        sizes[name] = os.path.getsize(path)
+        loaded = load_demos(path)
+        for key, value in tensors.items():
+            assert torch.equal(loaded[key], value), f"{name}: {key} did not round-trip"
+        del loaded
+        reads[name] = lambda path=path: load_demos(path)
+        streams[name] = lambda path=path: sum(ep.batch_size[0] for ep in iter_episodes(path))
+        peaks[name] = peak_memory(lambda path=path: [None for _ in iter_episodes(path)])
+    read_s = best_times(reads, args.repeat)
+    stream_s = best_times(streams, args.repeat)
+    t_numpy = read_s["numpy.savez/load"]
 
-            _, t_w = timed(write)
-            loaded, t_r = timed(lambda path=path: load_demos(path), rep)
-            assert torch.equal(loaded["pixels"], tensors["pixels"]), "round trip failed"
-            assert torch.equal(loaded["aux"], tensors["aux"]), "round trip failed"
-            del loaded
-            _, t_s = timed(
-                lambda path=path: sum(ep.batch_size[0] for ep in iter_episodes(path)), rep
-            )
-            peak = peak_memory(lambda path=path: [None for _ in iter_episodes(path)])
-            rows.append((f"MCAP {compression}", t_w, t_r, os.path.getsize(path), t_s, peak))
-    finally:
-        if args.dir is None:
-            shutil.rmtree(scratch, ignore_errors=True)
-
-    print()
     head = (
         f"{'format':<18}{'write st/s':>11}{'write MB/s':>11}{'read st/s':>11}{'read MB/s':>10}"
-        f"{'stream st/s':>12}{'size/raw':>9}{'stream peak MB':>15}{'read vs numpy':>14}"
+        f"{'stream st/s':>12}{'size/raw':>10}{'stream peak MB':>15}{'read/numpy':>11}"
     )
     print(head)
     print("-" * len(head))
-    for name, t_w, t_r, size, t_s, peak in rows:
-        stream = f"{n / t_s:>12.0f}" if t_s else f"{'-':>12}"
-        peak_s = f"{peak / 1e6:>15.1f}" if peak else f"{'-':>15}"
+    for name in reads:
+        t_w, t_r = write_s[name], read_s[name]
+        stream = f"{n / stream_s[name]:>12.0f}" if name in stream_s else f"{'-':>12}"
+        peak = f"{peaks[name] / 1e6:>15.1f}" if name in peaks else f"{'-':>15}"
         print(
             f"{name:<18}{n / t_w:>11.0f}{mb / t_w:>11.0f}{n / t_r:>11.0f}{mb / t_r:>10.0f}"
-            f"{stream}{size / raw_bytes:>9.3f}{peak_s}{t_r / t_numpy:>13.2f}x"
+            f"{stream}{sizes[name] / raw_bytes:>10.3f}{peak}{t_r / t_numpy:>10.2f}x"
         )
-    print()
-    for name, _, t_r, _, _, _ in rows:
-        if name.startswith("MCAP"):
-            print(
-                f"{name}: reads {n / t_r / ENV_STEPS_PER_S:.0f}x faster than highway-env produces "
-                f"frames (~{ENV_STEPS_PER_S:.0f} steps/s; target >= 10x) and takes "
-                f"{t_r / t_numpy:.2f}x the time of numpy.load (target <= 3x)"
-            )
+    print("(DemoWriter's default compression, 'auto', picks lz4 for this data: frames)")
+    for name in streams:
+        t_r = read_s[name]
+        ok = "ok" if n / t_r >= 10 * ENV_STEPS_PER_S and t_r <= 3 * t_numpy else "MISSED"
+        print(
+            f"{name}: load_demos {n / t_r / ENV_STEPS_PER_S:.0f}x the ~{ENV_STEPS_PER_S:.0f} "
+            f"steps/s of highway-env (target >= 10x), {t_r / t_numpy:.2f}x the time of "
+            f"numpy.load (target <= 3x): {ok}"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=10_000)
+    parser.add_argument("--episode-length", type=int, default=200)
+    parser.add_argument("--frames", nargs="+", choices=["rendered", "noisy"], default=None)
+    parser.add_argument("--compression", nargs="+", default=["zstd", "lz4", "none"])
+    parser.add_argument("--chunk-size", type=int, default=1 << 20)
+    parser.add_argument("--repeat", type=int, default=5, help="read rounds (best time kept)")
+    parser.add_argument("--dir", default=None, help="scratch folder (a temporary one by default)")
+    args = parser.parse_args(argv)
+    print(
+        f"torch {torch.__version__}, numpy {np.__version__}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
+    scratch = args.dir or tempfile.mkdtemp(prefix="bench_demos_")
+    os.makedirs(scratch, exist_ok=True)
+    try:
+        for kind in args.frames or ["rendered", "noisy"]:
+            run(kind, args, scratch)
+    finally:
+        if args.dir is None:
+            shutil.rmtree(scratch, ignore_errors=True)
     return 0
 
 

@@ -45,6 +45,19 @@ _FOOTER_LEN = 9 + 20  # opcode, length, summary_start, summary_offset_start, sum
 _MAX_CHUNK = 1 << 33  # 8 GiB: larger uncompressed sizes are treated as damage
 _PREFETCH_MIN = 1 << 18  # chunks this large (uncompressed) are decoded by worker threads
 _PREFETCH_DEPTH = 4  # chunks decoded ahead of the one being parsed
+# Worker threads pay off only with cores to spare: on a 2-core machine that is also busy they
+# made reading slower (measured with bench/demos.py), so they are used from 4 CPUs on.
+
+
+def _default_workers() -> int:
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    return 2 if cpus >= 4 else 0
+
+
+_WORKERS = _default_workers()
 
 
 _LOCAL = threading.local()
@@ -243,7 +256,8 @@ class RecordScanner:
         known_channels: called with a channel id; a chunk mentioning an unknown channel is
             always read (it may declare it).
         validate_crcs: check every chunk's CRC-32 of its uncompressed records.
-        workers: threads that decompress big chunks ahead of parsing (0: none).
+        workers: threads that decompress big chunks ahead of parsing (0: none; default: 2 when
+            the process may use at least 4 CPUs, else 0).
     """
 
     def __init__(
@@ -254,10 +268,10 @@ class RecordScanner:
         wanted: Callable[[set[int]], bool] | None = None,
         known_channels: Callable[[int], bool] | None = None,
         validate_crcs: bool = True,
-        workers: int = 2,
+        workers: int | None = None,
     ) -> None:
         self.path = path
-        self._workers = workers
+        self._workers = _WORKERS if workers is None else workers
         self._f = f
         self._wanted = wanted
         self._known = known_channels
@@ -282,10 +296,11 @@ class RecordScanner:
     def records(self) -> Iterator[Any]:
         """Yield Metadata, Schema, Channel and Message records until DataEnd (or the end).
 
-        Large chunks are decompressed and CRC-checked by worker threads (zstd, lz4 and zlib
-        release the GIL) a few chunks ahead of the one being parsed; records, errors and the
-        end of the scan still come in file order.
+        With ``workers``, large chunks are decompressed and CRC-checked by worker threads
+        (zstd, lz4 and zlib release the GIL) a few chunks ahead of the one being parsed;
+        records, errors and the end of the scan still come in file order.
         """
+        depth = _PREFETCH_DEPTH if self._workers else 0
         pending: deque[Any] = deque()
         pool: ThreadPoolExecutor | None = None
         producer = self._top_level()
@@ -304,7 +319,7 @@ class RecordScanner:
                     pending.append(pool.submit(self._decode, item))
                 else:
                     pending.append(item)
-                while len(pending) > _PREFETCH_DEPTH:
+                while len(pending) > depth:
                     yield from self._resolve(pending.popleft())
             while pending:
                 yield from self._resolve(pending.popleft())

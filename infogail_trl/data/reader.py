@@ -31,6 +31,7 @@ from tensordict import TensorDict
 
 from infogail_trl.data import format as fmt
 from infogail_trl.data._scan import (
+    MAGIC,
     OP_CHUNK,
     Channel,
     Message,
@@ -143,6 +144,7 @@ class _FileReader:
         self._requested = list(keys) if keys is not None else None
         self._on_truncated = on_truncated
         self._file = open(self.path, "rb")  # noqa: SIM115
+        self._records: Iterator[Any] | None = None
         try:
             self._scanner = RecordScanner(
                 self.path,
@@ -155,7 +157,7 @@ class _FileReader:
                 size = self._scanner.state.size
                 if size >= 8:
                     self._file.seek(0)
-                    if self._file.read(8) == b"\x89MCAP0\r\n":
+                    if self._file.read(8) == MAGIC:
                         raise DemoTruncatedError(
                             self.path,
                             "the file has no MCAP footer: it is truncated (its writer did not "
@@ -171,7 +173,7 @@ class _FileReader:
             self._episode_channel: int | None = None
             self.metadata = self._read_metadata()
         except BaseException:
-            self._file.close()
+            self.close()
             raise
         self.complete_episodes = 0
         self.complete_steps = 0
@@ -190,7 +192,8 @@ class _FileReader:
 
     # ------------------------------------------------------------------ helpers
     def close(self) -> None:
-        self._records.close()
+        if self._records is not None:
+            self._records.close()  # type: ignore[attr-defined]
         self._file.close()
 
     def _corrupt(self, problem: str) -> DemoCorruptError:

@@ -292,6 +292,8 @@ def test_writer_process_killed_mid_episode(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait(timeout=30)
+        proc.stdout.close()
     assert proc.returncode == -signal.SIGKILL
     with pytest.warns(DemoTruncatedWarning, match="read 3 complete episode.*lost 1 incomplete"):
         episodes = list(iter_episodes(path))
@@ -314,8 +316,9 @@ def _alarm(signum, frame):
 @pytest.mark.skipif(not hasattr(signal, "SIGALRM"), reason="needs SIGALRM for the time bound")
 @pytest.mark.parametrize("threads", [False, True], ids=["inline", "worker-threads"])
 def test_fuzz_truncations_and_byte_flips(tmp_path, monkeypatch, threads):
-    if threads:  # decode every chunk in the worker threads (normally only big ones)
+    if threads:  # decode every chunk in worker threads (normally: big ones, with 4+ CPUs)
         monkeypatch.setattr(scan_module, "_PREFETCH_MIN", 0)
+        monkeypatch.setattr(scan_module, "_WORKERS", 2)
     rng = random.Random(1234 + threads)
     bases = []
     for compression in ("zstd", "lz4", "none"):

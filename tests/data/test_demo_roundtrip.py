@@ -341,7 +341,7 @@ def test_begin_episode_labels_and_discard_before_any_step(tmp_path):
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
-def test_big_chunks_are_decoded_by_worker_threads(tmp_path, monkeypatch, compression):
+def test_big_chunks_can_be_decoded_by_worker_threads(tmp_path, monkeypatch, compression):
     g = torch.Generator().manual_seed(0)
     td = TensorDict(
         pixels=torch.randint(0, 4, (40, 3, 110, 200), generator=g, dtype=torch.uint8),
@@ -360,7 +360,16 @@ def test_big_chunks_are_decoded_by_worker_threads(tmp_path, monkeypatch, compres
         return decode(self, job)
 
     monkeypatch.setattr(_scan.RecordScanner, "_decode", spy)
+    monkeypatch.setattr(_scan, "_WORKERS", 2)  # the default with 4+ CPUs
     loaded = load_demos(path)
     assert torch.equal(loaded["pixels"], torch.cat([td["pixels"], td["pixels"][:5]]))
     assert any(name.startswith("mcap-read") for name in threads)
     assert any(not name.startswith("mcap-read") for name in threads)  # small chunks inline
+
+
+def test_same_data_gives_the_same_file(tmp_path):
+    for name in ("a", "b"):
+        with DemoWriter(tmp_path / f"{name}.mcap", metadata={"seed": 1}) as w:
+            w.write_episode(_episode(4, seed=0))
+            w.write_episode(_episode(3, seed=1))
+    assert (tmp_path / "a.mcap").read_bytes() == (tmp_path / "b.mcap").read_bytes()

@@ -100,6 +100,7 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         run_dir, metrics=metrics, config_yaml=config_yaml, figures=figures, title=str(cfg.name)
     )
     print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))}))
+    print(f"report: {run_dir / 'report.md'}", file=sys.stderr)
     return metrics
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import platform
 import statistics
@@ -30,6 +31,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -63,7 +65,12 @@ def _load() -> str:
 
 # ------------------------------------------------------------------------------ time to target
 def time_to_target(
-    cfg: DictConfig, expert: TensorDictBase, *, max_iterations: int, eval_every: int
+    cfg: DictConfig,
+    expert: TensorDictBase,
+    *,
+    max_iterations: int,
+    eval_every: int,
+    verbose: bool = False,
 ) -> dict[str, Any]:
     """Train from BC until the target is met (checked every ``eval_every`` iterations)."""
     trainer = build_trainer(cfg, expert=expert, evaluate=False)
@@ -88,6 +95,8 @@ def time_to_target(
             "modes_reproduced": int(m["modes_reproduced"]),
             "code_consistency": float(m["code_consistency"]),
         }
+        if verbose:
+            print("   ", row, f"{time.perf_counter() - t0:.0f} s", flush=True)
         key = (row["modes_reproduced"], row["posterior_accuracy"])
         if key >= (best["modes_reproduced"], best["posterior_accuracy"]):
             best = row
@@ -121,7 +130,11 @@ def run_targets(args: argparse.Namespace, data_root: str) -> None:
             expert = load_expert_demos(cfg)
             torch.set_num_threads(1)
             r = time_to_target(
-                cfg, expert, max_iterations=args.max_iterations, eval_every=args.eval_every
+                cfg,
+                expert,
+                max_iterations=args.max_iterations,
+                eval_every=args.eval_every,
+                verbose=args.verbose,
             )
             r.update(policy_opt=opt, seed=seed)
             rows.append(r)
@@ -244,9 +257,9 @@ def run_throughput(args: argparse.Namespace, data_root: str) -> None:
             print(f" {name:32s} {v:10.0f} {v / raw_policy:13.2f} {v / raw_random:13.2f}")
         c = fps["collector (trainer.collect)"]
         print(
-            f" pipeline overhead: the collector runs at {c / raw_policy:.2f}x the raw loop with the "
-            f"same policy ({raw_policy / c:.2f}x slower), {c / raw_random:.2f}x the random-action "
-            "loop"
+            f" pipeline overhead: the collector runs at {c / raw_policy:.2f}x the raw loop with "
+            f"the same policy ({raw_policy / c:.2f}x slower), {c / raw_random:.2f}x the "
+            "random-action loop"
         )
 
 
@@ -288,9 +301,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--max-iterations", type=int, default=150)
     parser.add_argument("--eval-every", type=int, default=5)
-    parser.add_argument(
-        "--policy-opt", nargs="+", choices=("trpo", "ppo"), default=["trpo", "ppo"]
-    )
+    parser.add_argument("--policy-opt", nargs="+", choices=("trpo", "ppo"), default=["trpo", "ppo"])
     parser.add_argument(
         "--parts",
         nargs="+",
@@ -300,11 +311,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-envs", type=int, nargs="+", default=[32, 256])
     parser.add_argument("--batches", type=int, default=2, help="batches per throughput repeat")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--verbose", action="store_true", help="print every evaluation")
     parser.add_argument("--data-root", default=None, help="where demos go (default: a temp dir)")
     parser.add_argument(
         "--override", nargs="*", default=[], help="hydra overrides for every training run"
     )
     args = parser.parse_args(argv)
+    # float() of a loss that still requires grad, in the trainer's statistics: harmless here
+    warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad=True")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # storage-initialised messages
     if args.max_iterations < 1 or args.eval_every < 1:
         parser.error("--max-iterations and --eval-every must be >= 1")
     torch.set_num_threads(1)

@@ -2,15 +2,58 @@
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
 import nbformat
 import pytest
+import torch
+from hydra import compose, initialize_config_dir
 from nbclient import NotebookClient
+from omegaconf import DictConfig
+
+from infogail_trl.experiment import build_networks, trainer_config
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 CIRCLES = NOTEBOOKS / "01_circles_infogail.ipynb"
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+# TrainerConfig fields the notebook sets from its budget, not from configs/
+BUDGET_FIELDS = {
+    "seed",
+    "iterations",
+    "frames_per_batch",
+    "eval_every",
+    "checkpoint_every",
+    "progress_bar",
+    "extra",
+}
+CONFIG_MARK = "NOTEBOOK_TRAINER_CONFIG "
+NETWORKS_MARK = "NOTEBOOK_NETWORKS "
+NETWORKS = ("policy", "value", "critic", "posterior")
+REPORT_CELL = f"""
+import dataclasses, json
+print({CONFIG_MARK!r} + json.dumps(dataclasses.asdict(config)))
+print({NETWORKS_MARK!r} + json.dumps({{
+    name: {{"repr": repr(net), "buffers": {{k: b.tolist() for k, b in net.named_buffers()}}}}
+    for name, net in zip({NETWORKS!r}, (policy, value, critic, posterior))
+}}))
+"""
+
+
+def _describe(net: torch.nn.Module) -> dict:
+    """What the notebook's extra cell reports: structure (activations, sizes) and fixed buffers."""
+    return {"repr": repr(net), "buffers": {k: b.tolist() for k, b in net.named_buffers()}}
+
+
+def _marked(nb: nbformat.NotebookNode, mark: str) -> dict:
+    line = next(ln for ln in _stream_text(nb).splitlines() if ln.startswith(mark))
+    return json.loads(line[len(mark) :])
+
+
+def _circles_cfg(data_root: Path) -> DictConfig:
+    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
+        return compose("config", overrides=["experiment=circles", f"data_root={data_root}"])
 
 
 def _stream_text(nb: nbformat.NotebookNode) -> str:
@@ -59,6 +102,8 @@ def executed_circles(
     mp.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     try:
         nb = nbformat.read(CIRCLES, as_version=4)
+        # an extra last cell (not in the file) reports the notebook's config and networks
+        nb.cells.append(nbformat.v4.new_code_cell(REPORT_CELL))
         client = NotebookClient(
             nb,
             timeout=120,
@@ -107,3 +152,34 @@ def test_circles_notebook_runs(executed_circles: tuple[nbformat.NotebookNode, Pa
     assert kl and 0.0 < float(kl.group(1)) <= 0.01
     # the expert figure and the trajectories-by-code figure
     assert _images(nb) == 2
+
+
+def test_circles_notebook_uses_the_configs_values(
+    executed_circles: tuple[nbformat.NotebookNode, Path], tmp_path: Path
+) -> None:
+    """The tutorial's TrainerConfig is `infogail-train experiment=circles`'s, budget aside."""
+    nb, _ = executed_circles
+    notebook = _marked(nb, CONFIG_MARK)
+    expected = trainer_config(_circles_cfg(tmp_path)).__dict__
+    differ = {
+        k: (notebook[k], expected[k])
+        for k in expected
+        if k not in BUDGET_FIELDS and notebook[k] != expected[k]
+    }
+    assert not differ, (
+        f"notebook vs configs/ (experiment=circles), update the notebook's TrainerConfig: {differ}"
+    )
+
+
+def test_circles_notebook_builds_the_configs_networks(
+    executed_circles: tuple[nbformat.NotebookNode, Path], tmp_path: Path
+) -> None:
+    """Same layers, activations and fixed std as ``build_networks`` of the circles config."""
+    nb, _ = executed_circles
+    notebook = _marked(nb, NETWORKS_MARK)
+    nets = build_networks(_circles_cfg(tmp_path))
+    for name in NETWORKS:
+        assert notebook[name] == _describe(getattr(nets, name)), (
+            f"notebook's {name} differs from build_networks(configs/ experiment=circles): "
+            "update the notebook's network cell (configs/config.yaml, model section)"
+        )

@@ -399,7 +399,7 @@ class InfoGAILTrainer:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.ppo_loss.parameters(), 1.0)
                 self.ppo_optim.step()
-        return {k: float(v) for k, v in out.items() if v.numel() == 1}
+        return {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
 
     def train_iteration(self) -> dict[str, float]:
         """One full iteration; returns its statistics (also logged)."""

@@ -21,7 +21,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.modules import ProbabilisticActor
 
 from infogail_trl.envs.circles import HISTORY, CirclesEnv
-from infogail_trl.experts.circles import DEFAULT_CIRCLE_MODES, CirclesExpert
+from infogail_trl.experts.circles import DEFAULT_CIRCLE_MODES
 from infogail_trl.modules import make_critic, make_policy, make_posterior, make_value
 from infogail_trl.modules.posterior import Posterior
 from infogail_trl.trainer import InfoGAILTrainer, TrainerConfig
@@ -334,8 +334,3 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
         latent=build_latent(cfg, seed=int(cfg.get("seed", 0))),
         metrics=metrics,
     )
-
-
-def circles_expert(cfg: DictConfig) -> CirclesExpert:
-    """The scripted expert of ``cfg.env.demos``."""
-    return CirclesExpert(seed=int(_env_cfg(cfg).demos.seed))

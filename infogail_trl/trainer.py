@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -525,10 +525,6 @@ class InfoGAILTrainer:
         except Exception as err:  # torch raises several types for a damaged file
             raise ValueError(f"InfoGAILTrainer: cannot read checkpoint {path}: {err}") from err
         self.load_state_dict(state)
-
-    def generated_sample(self, n: int) -> TensorDict:
-        """``n`` generated pairs from the buffer (for diagnostics)."""
-        return self.generated_buffer.sample(n)
 
 
 def _env_generators(env: EnvBase) -> list[torch.Generator]:

@@ -18,7 +18,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -110,7 +110,6 @@ class TrainerConfig:
     eval_every: int = 10
     checkpoint_every: int = 10
     progress_bar: bool = True
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def reward_convention(self) -> str:
         """The :func:`~infogail_trl.transforms.critic_reward` convention of this config."""

@@ -26,7 +26,6 @@ BUDGET_FIELDS = {
     "eval_every",
     "checkpoint_every",
     "progress_bar",
-    "extra",
 }
 CONFIG_MARK = "NOTEBOOK_TRAINER_CONFIG "
 NETWORKS_MARK = "NOTEBOOK_NETWORKS "

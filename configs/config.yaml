@@ -4,11 +4,19 @@ defaults:
   - env: circles
   - algo: infogail
   - policy_opt: trpo
+  - collector: single
   - _self_
   - experiment: null
 
 name: ${env.name}_${algo.name}
 seed: 0
+# auto: cuda if available, else cpu; or cpu, cuda, cuda:N (networks, buffers, losses)
+device: auto
+# a checkpoint to continue from (its run folder is reused and its logs appended to); the run's
+# config must match the checkpoint's folder's config.yaml, except trainer.iterations and
+# bookkeeping fields; true (or a list of fields, e.g. [trainer.lambda_info]) accepts differences
+resume: null
+resume_allow_config_change: false
 # intra-op threads of torch; 1 is fastest for the small circles networks on a 2-core machine
 threads: 1
 # root for relative data paths (demos); defaults to the directory the command was run from
@@ -42,7 +50,8 @@ logger:
 
 hydra:
   run:
-    dir: outputs/${name}/seed${seed}_${now:%Y%m%d-%H%M%S}
+    # a resumed run continues in its checkpoint's folder
+    dir: ${infogail.run_dir:${resume},'outputs/${name}/seed${seed}_${now:%Y%m%d-%H%M%S}'}
   sweep:
     dir: multirun/${now:%Y%m%d-%H%M%S}
     subdir: ${name}_seed${seed}

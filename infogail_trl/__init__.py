@@ -1,7 +1,8 @@
 """infogail-trl: InfoGAIL (Li, Song & Ermon, NeurIPS 2017) as modular TorchRL components.
 
-Subpackages: ``envs``, ``experts``, ``transforms``, ``modules``, ``objectives``, ``data``;
-modules: ``trainer``, ``evaluation``, ``experiment``. ``load_run(run_dir)`` rebuilds a trained run.
+Subpackages: ``tasks`` (one module per task), ``envs``, ``experts``, ``transforms``, ``modules``,
+``objectives``, ``data``, ``evaluation``; modules: ``trainer``, ``collectors``, ``experiment``.
+``load_run(run_dir)`` rebuilds a trained run.
 """
 
 from __future__ import annotations

@@ -1,12 +1,14 @@
-"""From a (hydra) config to the parts of a run: env, latent code, networks, expert data, trainer.
+"""From a (hydra) config to the parts of a run: task, env, code, networks, collector, trainer.
 
 The CLI, :func:`load_run`, the notebook and the benchmark all build through these functions, so
-a run folder's ``config.yaml`` is enough to rebuild what was trained.
+a run folder's ``config.yaml`` is enough to rebuild what was trained. Nothing here knows which
+task runs: the task comes from ``env.task`` (:func:`~infogail_trl.tasks.load_task`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -20,37 +22,77 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.modules import ProbabilisticActor
 
-from infogail_trl.envs.circles import HISTORY, CirclesEnv
-from infogail_trl.experts.circles import DEFAULT_CIRCLE_MODES
+from infogail_trl.evaluation.rollouts import find_latent
 from infogail_trl.modules import make_critic, make_policy, make_posterior, make_value
 from infogail_trl.modules.posterior import Posterior
-from infogail_trl.trainer import InfoGAILTrainer, TrainerConfig
+from infogail_trl.tasks.base import EnvFactory, Task, load_task, make_latent
+from infogail_trl.trainer import InfoGAILTrainer, TrainerConfig, resolve_device
 from infogail_trl.transforms.latent_code import LatentCode
 
 __all__ = [
     "Networks",
     "LoadedRun",
+    "build_collector",
     "build_env",
     "build_networks",
+    "build_task",
     "build_trainer",
+    "evaluate_policy",
     "load_expert_demos",
     "load_run",
+    "make_env_fn",
+    "make_evaluate_fn",
+    "resume_run_dir",
     "trainer_config",
 ]
 
-KNOWN_ENVS = ("circles",)
+
+def resume_run_dir(resume: str | None, default: str) -> str:
+    """The run folder of a run: the checkpoint's folder when resuming, else ``default``.
+
+    Registered as the ``${infogail.run_dir:resume,default}`` resolver of ``hydra.run.dir``, so a
+    resumed run writes into the folder it continues (``resume`` may name the checkpoint or its
+    folder).
+
+    Example:
+        >>> resume_run_dir(None, "outputs/new")
+        'outputs/new'
+    """
+    if resume is None or str(resume) in ("", "None", "null"):
+        return str(default)
+    path = Path(str(resume))
+    if path.is_dir():
+        path = path / "checkpoint.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"resume={resume}: no checkpoint at {path}")
+    return str(path.parent)
+
+
+OmegaConf.register_new_resolver("infogail.run_dir", resume_run_dir, replace=True)
 
 
 def _env_cfg(cfg: DictConfig) -> DictConfig:
     if "env" not in cfg or cfg.env is None:
         raise KeyError("config: missing the 'env' group (e.g. env=circles)")
-    if cfg.env.name not in KNOWN_ENVS:
-        raise ValueError(f"config: unknown env.name {cfg.env.name!r}; expected one of {KNOWN_ENVS}")
     return cfg.env
 
 
+def build_task(cfg: DictConfig) -> Task:
+    """The task of ``cfg.env`` (its ``task`` field is the class's import path)."""
+    return load_task(OmegaConf.to_container(_env_cfg(cfg), resolve=True))
+
+
+def _num_workers(cfg: DictConfig) -> int:
+    collector = cfg.get("collector", None) or {}
+    return int(collector.get("num_workers", 1))
+
+
 def trainer_config(cfg: DictConfig) -> TrainerConfig:
-    """``cfg.trainer`` (plus ``cfg.seed``) as a :class:`TrainerConfig`; unknown keys are errors."""
+    """``cfg.trainer`` (plus ``cfg.seed``, ``cfg.device``) as a :class:`TrainerConfig`.
+
+    Unknown keys are errors. ``frames_per_batch`` defaults to one episode per env of every
+    collector worker: ``num_workers * env.n_envs * env.horizon``.
+    """
     fields = {f.name for f in dataclasses.fields(TrainerConfig)}
     values = OmegaConf.to_container(cfg.get("trainer", {}), resolve=True)
     unknown = sorted(set(values) - fields)
@@ -59,14 +101,18 @@ def trainer_config(cfg: DictConfig) -> TrainerConfig:
             f"config: unknown trainer option(s) {unknown}; valid options: {sorted(fields)}"
         )
     values["seed"] = int(cfg.get("seed", values.get("seed", 0)))
-    env_cfg = _env_cfg(cfg)
-    whole_episodes = int(env_cfg.n_envs) * int(env_cfg.horizon)
+    if "device" in fields and cfg.get("device", None) is not None:
+        values["device"] = str(cfg.device)
+    task = build_task(cfg)
+    workers = _num_workers(cfg)
+    whole_episodes = workers * task.n_envs * task.horizon
     if values.get("frames_per_batch") is None:
         values["frames_per_batch"] = whole_episodes  # one episode per env per iteration
     elif int(values["frames_per_batch"]) % whole_episodes:
         raise ValueError(
             f"config: trainer.frames_per_batch={values['frames_per_batch']} must be a multiple of "
-            f"env.n_envs * env.horizon = {whole_episodes} (whole episodes, codes held per episode)"
+            f"collector.num_workers * env.n_envs * env.horizon = {workers} * {task.n_envs} * "
+            f"{task.horizon} = {whole_episodes} (whole episodes, codes held per episode)"
         )
     config = TrainerConfig(**values)
     config.validate()
@@ -75,13 +121,22 @@ def trainer_config(cfg: DictConfig) -> TrainerConfig:
 
 def build_latent(cfg: DictConfig, *, seed: int = 0) -> LatentCode:
     """The latent code transform of ``cfg.latent``."""
-    lat = cfg.latent
-    return LatentCode(
-        int(lat.dim),
-        prior=str(lat.get("prior", "categorical")),
-        probs=lat.get("probs", None),
-        seed=seed,
-    )
+    return make_latent(cfg.latent, seed=seed)
+
+
+def make_env_fn(cfg: DictConfig, *, task: Task | None = None) -> EnvFactory:
+    """The picklable ``create_env_fn(seed)`` of ``cfg``: one worker's env and its LatentCode.
+
+    Example:
+        >>> from hydra import compose, initialize_config_dir
+        >>> from infogail_trl.cli.train import CONFIG_DIR
+        >>> with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        ...     cfg = compose("config", overrides=["experiment=circles", "data_root=."])
+        >>> make_env_fn(cfg)(seed=0).batch_size
+        torch.Size([32])
+    """
+    task = build_task(cfg) if task is None else task
+    return task.env_factory(OmegaConf.to_container(cfg.latent, resolve=True))
 
 
 def build_env(
@@ -90,18 +145,17 @@ def build_env(
     batch_size: int | None = None,
     latent: LatentCode | None = None,
     seed: int = 0,
+    task: Task | None = None,
+    device: torch.device | str | None = None,
 ) -> TransformedEnv:
-    """The batched env with its latent code transform (``latent`` reused when given)."""
-    env_cfg = _env_cfg(cfg)
-    n = int(env_cfg.n_envs if batch_size is None else batch_size)
-    base = CirclesEnv(
-        batch_size=n,
-        horizon=int(env_cfg.horizon),
-        speed=float(env_cfg.speed),
-        start_noise=float(env_cfg.get("start_noise", 0.0)),
+    """The task's batched env with its latent code transform (``latent`` reused when given)."""
+    task = build_task(cfg) if task is None else task
+    return task.make_env(
+        batch_size=batch_size,
         seed=seed,
+        latent=latent if latent is not None else build_latent(cfg, seed=seed),
+        device=device,
     )
-    return TransformedEnv(base, latent if latent is not None else build_latent(cfg, seed=seed))
 
 
 def env_factory(cfg: DictConfig, latent: LatentCode) -> Callable[[int], EnvBase]:
@@ -109,10 +163,11 @@ def env_factory(cfg: DictConfig, latent: LatentCode) -> Callable[[int], EnvBase]
 
     For evaluation rollouts: fixing a code on ``latent`` then applies to the env just built.
     """
+    task = build_task(cfg)
 
     def factory(batch_size: int) -> EnvBase:
         latent.reset_parent()
-        return build_env(cfg, batch_size=batch_size, latent=latent)
+        return build_env(cfg, batch_size=batch_size, latent=latent, task=task)
 
     return factory
 
@@ -127,17 +182,23 @@ class Networks:
     posterior: Posterior
 
 
-def build_networks(cfg: DictConfig) -> Networks:
-    """Policy, value, critic and posterior for the env of ``cfg`` (sizes from ``cfg.model``)."""
-    _env_cfg(cfg)
+def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
+    """Policy, value, critic and posterior for the task of ``cfg`` (sizes from ``cfg.model``).
+
+    The inputs (keys, shapes, action size) come from the task's
+    :attr:`~infogail_trl.tasks.Task.inputs`.
+    """
+    task = build_task(cfg) if task is None else task
+    inputs = task.inputs
     m = cfg.model
-    obs_dim, action_dim, latent_dim = 2 * HISTORY, 2, int(cfg.latent.dim)
+    latent_dim, action_dim = int(cfg.latent.dim), int(inputs.action_dim)
     discrete = str(cfg.latent.get("prior", "categorical")) == "categorical"
     hidden = tuple(m.hidden)
     act = str(m.activation)
+    state, critic_state = inputs.state_kwargs(critic=False), inputs.state_kwargs(critic=True)
     return Networks(
         policy=make_policy(
-            observation_dim=obs_dim,
+            **state,
             action_dim=action_dim,
             latent_dim=latent_dim,
             hidden=hidden,
@@ -146,17 +207,15 @@ def build_networks(cfg: DictConfig) -> Networks:
             learn_std=bool(m.learn_std),
             bounded=bool(m.get("bounded", False)),
         ),
-        value=make_value(
-            observation_dim=obs_dim, latent_dim=latent_dim, hidden=hidden, activation=act
-        ),
+        value=make_value(**state, latent_dim=latent_dim, hidden=hidden, activation=act),
         critic=make_critic(
-            observation_dim=obs_dim,
+            **critic_state,
             action_dim=action_dim,
             hidden=tuple(m.get("critic_hidden", hidden)),
             activation=str(m.get("critic_activation", act)),
         ),
         posterior=make_posterior(
-            observation_dim=obs_dim,
+            **critic_state,
             action_dim=action_dim,
             latent_dim=latent_dim,
             discrete=discrete,
@@ -166,22 +225,51 @@ def build_networks(cfg: DictConfig) -> Networks:
     )
 
 
-def load_expert_demos(cfg: DictConfig) -> TensorDictBase:
-    """The expert (s, a) pairs of ``cfg.env.demos``: read from MCAP, recorded on first use."""
-    from infogail_trl.data import ensure_circles_demos, load_demos
+def load_expert_demos(cfg: DictConfig, *, task: Task | None = None) -> TensorDictBase:
+    """The task's expert (s, a) pairs (with ``mode`` labels), recorded on first use."""
+    task = build_task(cfg) if task is None else task
+    return task.load_demos(data_root=cfg.get("data_root", None))
 
-    demos = _env_cfg(cfg).demos
-    path = Path(str(demos.path))
-    if not path.is_absolute():
-        path = Path(str(cfg.get("data_root", os.getcwd()))) / path
-    ensure_circles_demos(
-        path,
-        episodes_per_mode=int(demos.episodes_per_mode),
-        horizon=int(cfg.env.horizon),
-        speed=float(cfg.env.speed),
-        seed=int(demos.seed),
+
+def build_collector(
+    cfg: DictConfig,
+    *,
+    create_env_fn: EnvFactory,
+    policy: TensorDictModuleBase,
+    config: TrainerConfig,
+    device: torch.device | None = None,
+) -> Any:
+    """The collector of ``cfg.collector`` (``kind``, ``num_workers``, Ray options).
+
+    ``kind: single`` gives None: the trainer's own single-process ``Collector`` on its env.
+    Other kinds come from :func:`infogail_trl.collectors.make_collector`, worker ``i`` building
+    ``create_env_fn(seed + i)``.
+    """
+    section = cfg.get("collector", None)
+    settings = OmegaConf.to_container(section, resolve=True) if section is not None else {}
+    kind = str(settings.pop("kind", "single"))
+    num_workers = int(settings.pop("num_workers", 1))
+    if kind == "single" and num_workers == 1:
+        return None
+    from infogail_trl.collectors import make_collector
+
+    ray_init_config = dict(settings.pop("ray_init_config", None) or {})
+    address = settings.pop("address", None)
+    if address is not None:
+        ray_init_config["address"] = str(address)
+    task = create_env_fn.task
+    return make_collector(
+        kind,
+        create_env_fn=create_env_fn,
+        policy=policy,
+        frames_per_batch=config.frames_per_batch,
+        num_workers=num_workers,
+        seed=config.seed,
+        device=device,
+        ray_init_config=ray_init_config or None,
+        episode_frames=create_env_fn.batch_size * task.horizon,
+        **settings,
     )
-    return load_demos(path, keys=["observation", "action", "mode"])
 
 
 def build_trainer(
@@ -194,14 +282,18 @@ def build_trainer(
 ) -> InfoGAILTrainer:
     """The :class:`InfoGAILTrainer` of ``cfg`` (expert data loaded unless given)."""
     config = trainer_config(cfg)
+    device = resolve_device(str(cfg.get("device", "auto")))
     torch.manual_seed(config.seed)
-    latent = build_latent(cfg, seed=config.seed)
-    env = build_env(cfg, latent=latent, seed=config.seed)
-    nets = build_networks(cfg)
-    expert = load_expert_demos(cfg) if expert is None else expert
-    evaluate_fn = None
-    if evaluate:
-        evaluate_fn = make_evaluate_fn(cfg, expert=expert)
+    task = build_task(cfg)
+    create_env_fn = make_env_fn(cfg, task=task)
+    env = create_env_fn(config.seed)
+    latent = find_latent(env)
+    nets = build_networks(cfg, task=task)
+    expert = load_expert_demos(cfg, task=task) if expert is None else expert
+    evaluate_fn = make_evaluate_fn(cfg, expert=expert) if evaluate else None
+    collector = build_collector(
+        cfg, create_env_fn=create_env_fn, policy=nets.policy, config=config, device=device
+    )
     return InfoGAILTrainer(
         env=env,
         latent=latent,
@@ -214,7 +306,16 @@ def build_trainer(
         logger=logger,
         run_dir=run_dir,
         evaluate_fn=evaluate_fn,
+        collector=collector,
+        device=device,
+        can_terminate=task.can_terminate,
     )
+
+
+def _module_device(module: Any) -> torch.device | None:
+    params = module.parameters() if isinstance(module, torch.nn.Module) else iter(())
+    param = next(params, None)
+    return None if param is None or param.device.type == "cpu" else param.device
 
 
 def evaluate_policy(
@@ -223,30 +324,39 @@ def evaluate_policy(
     policy: ProbabilisticActor,
     posterior: Posterior | None,
     expert: TensorDictBase,
-    return_positions: bool = False,
+    return_trajectories: bool = False,
+    task: Task | None = None,
 ) -> dict[str, Any]:
-    """Posterior accuracy on ``expert`` and per-code rollout metrics, as ``cfg.eval`` says.
+    """Posterior accuracy on ``expert`` and the task's per-code rollout metrics (``cfg.eval``).
 
-    Rollouts sample the policy (``eval.deterministic=false``, the default): a code that does
-    not select a mode then shows as a mixture of modes, which is what code consistency measures.
+    ``eval.episodes_per_code`` rollouts per code of ``env.horizon`` steps, seeded with ``seed``;
+    actions are sampled (``eval.deterministic=false``, the default): a code that does not select
+    a mode then shows as a mixture of modes, which is what code consistency measures.
+    ``return_trajectories=True`` adds ``"trajectories"``: what
+    :meth:`~infogail_trl.tasks.Task.trajectories` keeps of the rollouts (not JSON-serialisable).
     """
     from infogail_trl import evaluation
 
+    task = build_task(cfg) if task is None else task
     settings = cfg.get("eval", {})
-    eval_latent = build_latent(cfg)
-    return evaluation.evaluate_circles(
+    device = _module_device(policy)
+    metrics = evaluation.evaluate_codes(
         policy=policy,
         posterior=posterior,
-        env_factory=env_factory(cfg, eval_latent),
-        latent=eval_latent,
+        env_factory=lambda n: build_env(cfg, batch_size=n, task=task, device=device),
+        latent=build_latent(cfg),
         expert=expert,
-        modes=DEFAULT_CIRCLE_MODES,
+        mode_metrics=task.mode_metrics,
         episodes_per_code=int(settings.get("episodes_per_code", 30)),
-        steps=int(cfg.env.horizon),
+        steps=task.horizon,
         seed=int(cfg.get("seed", 0)),
         deterministic=bool(settings.get("deterministic", False)),
-        return_positions=return_positions,
+        return_rollout=return_trajectories,
     )
+    if return_trajectories:
+        rollout = metrics.pop("rollout")
+        metrics["trajectories"] = {k: v.cpu() for k, v in task.trajectories(rollout).items()}
+    return metrics
 
 
 def make_evaluate_fn(
@@ -255,14 +365,12 @@ def make_evaluate_fn(
     """``fn(trainer) -> metrics``: posterior accuracy, and (``full``) per-code rollout metrics."""
     from infogail_trl import evaluation
 
+    task = build_task(cfg)
+
     def evaluate_fn(trainer: InfoGAILTrainer) -> dict:
         if full or cfg.get("eval", {}).get("rollouts_during_training", False):
             return evaluate_policy(
-                cfg,
-                policy=trainer.policy,
-                posterior=trainer.posterior,
-                expert=expert,
-                return_positions=full,
+                cfg, policy=trainer.policy, posterior=trainer.posterior, expert=expert, task=task
             )
         acc, _ = evaluation.posterior_accuracy(trainer.posterior, expert)
         return {"posterior_accuracy": acc}
@@ -272,10 +380,16 @@ def make_evaluate_fn(
 
 @dataclass
 class LoadedRun:
-    """A trained run, rebuilt from its folder by :func:`load_run`."""
+    """A trained run, rebuilt from its folder by :func:`load_run`.
+
+    ``latent`` is a :class:`LatentCode` of the run's config attached to no env: use it for codes
+    (``one_hot``, ``sample``) or as :func:`~infogail_trl.evaluation.rollout_codes`' ``latent``.
+    Each :meth:`make_env` env holds a code transform of its own.
+    """
 
     run_dir: Path
     config: DictConfig
+    task: Task
     policy: ProbabilisticActor
     posterior: Posterior
     critic: TensorDictModuleBase
@@ -283,9 +397,25 @@ class LoadedRun:
     latent: LatentCode
     metrics: Mapping[str, Any] | None
 
-    def make_env(self, batch_size: int = 1) -> TransformedEnv:
-        """A fresh env of the run's config whose latent code is this run's ``latent``."""
-        return build_env(self.config, batch_size=batch_size, latent=self.latent)
+    def make_env(
+        self,
+        batch_size: int = 1,
+        *,
+        code: torch.Tensor | list[float] | None = None,
+        seed: int | None = None,
+    ) -> TransformedEnv:
+        """A fresh env of the run's task with its own :class:`LatentCode`; callable any number
+        of times.
+
+        ``code``: fix the env's code for good (e.g. ``run.latent.one_hot(k)``); otherwise codes
+        are drawn at each reset, or fixed for a while with ``find_latent(env).fixed(code)``.
+        ``seed``: of the env and its code (default: the run's seed).
+        """
+        seed = int(self.config.get("seed", 0)) if seed is None else int(seed)
+        env = build_env(self.config, batch_size=batch_size, seed=seed, task=self.task)
+        if code is not None:
+            find_latent(env).fix(code)
+        return env
 
     def env_factory_for(self, latent: LatentCode) -> Callable[[int], EnvBase]:
         """``factory(batch_size)``: fresh envs holding ``latent`` (for evaluation rollouts)."""
@@ -293,18 +423,22 @@ class LoadedRun:
 
     def expert(self) -> TensorDictBase:
         """The run's expert demonstrations (with their ``mode`` labels, for evaluation)."""
-        return load_expert_demos(self.config)
+        return load_expert_demos(self.config, task=self.task)
 
 
 def load_run(run_dir: str | os.PathLike) -> LoadedRun:
-    """Rebuild a trained run: its policy (and D, Q, V) and a factory for its env.
+    """Rebuild a trained run: its policy (and D, Q, V), its task and fresh envs of it.
+
+    Roll it out as the metrics do: one code held per env, actions SAMPLED from the policy
+    (``ExplorationType.RANDOM``; the mean action is ``ExplorationType.DETERMINISTIC``).
 
     Example:
-        >>> from infogail_trl import load_run  # doctest: +SKIP
-        >>> run = load_run("outputs/circles")  # doctest: +SKIP
-        >>> env = run.make_env(batch_size=3)  # doctest: +SKIP
-        >>> with run.latent.fixed(run.latent.one_hot(0)):  # doctest: +SKIP
-        ...     rollout = env.rollout(128, run.policy)
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from infogail_trl import load_run
+        >>> run = load_run("outputs/circles_infogail/seed0_...")  # doctest: +SKIP
+        >>> env = run.make_env(batch_size=3, code=run.latent.one_hot(0))  # doctest: +SKIP
+        >>> with set_exploration_type(ExplorationType.RANDOM):  # doctest: +SKIP
+        ...     rollout = env.rollout(run.task.horizon, run.policy, break_when_any_done=False)
     """
     run_dir = Path(run_dir)
     cfg_path, ckpt_path = run_dir / "config.yaml", run_dir / "checkpoint.pt"
@@ -312,7 +446,8 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
         if not p.is_file():
             raise FileNotFoundError(f"load_run: {run_dir} is not a run folder (no {p.name})")
     cfg = OmegaConf.load(cfg_path)
-    nets = build_networks(cfg)
+    task = build_task(cfg)
+    nets = build_networks(cfg, task=task)
     try:
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     except Exception as err:
@@ -321,12 +456,11 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
         getattr(nets, name).load_state_dict(state[name])
     metrics = None
     if (run_dir / "metrics.json").is_file():
-        import json
-
         metrics = json.loads((run_dir / "metrics.json").read_text())
     return LoadedRun(
         run_dir=run_dir,
         config=cfg,
+        task=task,
         policy=nets.policy,
         posterior=nets.posterior,
         critic=nets.critic,

@@ -10,40 +10,61 @@ The iteration (DESIGN.md; paper, Algorithm 2), each step a method of its own:
     trainer.update_policy(batch)               # GAE(V(s,c)), then TRPO (or PPO); value step
 
 GAIL is the same trainer with ``lambda_info=0``; BC is :meth:`pretrain_bc` alone.
+
+Devices: ``device`` (``TrainerConfig.device``: ``auto|cpu|cuda[:N]``) holds the networks, the
+losses, the samples of both buffers and the collected batch (GAE and the policy step run there).
+Buffers store exactly the keys that D, Q and the BC step read (modules' ``in_keys``, nested keys
+included), in memory on the device or memory-mapped on disk (``buffer_storage="memmap"``).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import os
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import EnvBase
+from tensordict.utils import NestedKey
+from torchrl.collectors import BaseCollector, Collector
+from torchrl.data import ReplayBuffer, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.storages import TensorStorage
+from torchrl.envs import Compose, EnvBase
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from infogail_trl._atomic import atomic_write
+from infogail_trl._device import resolve_device
+from infogail_trl.data.buffer import STORAGES, bytes_per_frame, make_storage, stored_data
 from infogail_trl.modules.posterior import Posterior
 from infogail_trl.objectives.bc import bc_pretrain
-from infogail_trl.objectives.infogail_loss import InfoGAILLoss
+from infogail_trl.objectives.critic_loss import CriticLoss, check_reward_pair
+from infogail_trl.objectives.posterior_loss import PosteriorLoss
 from infogail_trl.objectives.trpo import TRPOLoss, trpo_step
 from infogail_trl.transforms.critic_reward import CriticReward
 from infogail_trl.transforms.latent_code import LatentCode
 from infogail_trl.transforms.posterior_reward import PosteriorReward
 from infogail_trl.transforms.reward_augmentation import RewardAugmentation
 
-__all__ = ["HOOKS", "InfoGAILTrainer", "TrainerConfig", "POLICY_OPTIMIZERS"]
+__all__ = [
+    "HOOKS",
+    "InfoGAILTrainer",
+    "POLICY_OPTIMIZERS",
+    "TERMINATIONS",
+    "TrainerConfig",
+    "resolve_device",
+]
+
+logger = logging.getLogger(__name__)
 
 POLICY_OPTIMIZERS = ("trpo", "ppo")
 # hook name -> what the hook is called with
@@ -52,7 +73,16 @@ HOOKS = {
     "after_rewards": "(trainer, batch): the rewards the policy step will see are written",
     "after_iteration": "(trainer, stats): the iteration's statistics, before they are logged",
 }
-_GENERATED_KEYS = ("observation", "aux", "features", "pixels", "action", "latent")
+TERMINATIONS = ("forbid", "survival_offset")
+TERMINATION_HELP = (
+    "Why: where episodes can end early (a crash, leaving the road), the imitation reward decides "
+    "whether ending is worth it. -D(s, a) and lambda1 * log Q(c|s, a) are mostly negative, so a "
+    "policy that crashes at once collects less of that negative reward than one that keeps "
+    "driving, and learns to crash. Choose trainer.termination=survival_offset with "
+    "trainer.critic_reward_offset > 0 (a constant paid for every step alive, as the authors' "
+    "code does: r = 2 + 0.1 D + log Q on pass) large enough that the per-step reward stays "
+    "positive."
+)
 
 
 @dataclass
@@ -110,6 +140,14 @@ class TrainerConfig:
     eval_every: int = 10
     checkpoint_every: int = 10
     progress_bar: bool = True
+    # where networks, losses and samples live: auto (cuda if available, else cpu) | cpu | cuda[:N]
+    device: str = "auto"
+    # replay-buffer storage: memory (on the device) | memmap (files under run_dir or a temp dir)
+    buffer_storage: str = "memory"
+    # episodes that end early (crash, off-road): "forbid" (the task's episodes only end at the
+    # horizon; a terminated step is an error) | "survival_offset" (critic_reward_offset > 0 pays
+    # every step alive, the authors' constant; see TERMINATION_HELP)
+    termination: str = "forbid"
 
     def reward_convention(self) -> str:
         """The :func:`~infogail_trl.transforms.critic_reward` convention of this config."""
@@ -128,20 +166,76 @@ class TrainerConfig:
                 raise ValueError(f"TrainerConfig: {name} must be >= 1, got {getattr(self, name)}")
         if self.lambda_info < 0:
             raise ValueError(f"TrainerConfig: lambda_info must be >= 0, got {self.lambda_info}")
+        check_reward_pair(self.critic_loss, self.reward_convention())
+        if self.termination not in TERMINATIONS:
+            raise ValueError(
+                f"TrainerConfig: unknown termination {self.termination!r}; expected one of "
+                f"{TERMINATIONS}"
+            )
+        if self.termination == "survival_offset" and self.critic_reward_offset <= 0:
+            raise ValueError(
+                "TrainerConfig: termination='survival_offset' needs critic_reward_offset > 0, "
+                f"got {self.critic_reward_offset}. " + TERMINATION_HELP
+            )
+        if self.buffer_storage not in STORAGES:
+            raise ValueError(
+                f"TrainerConfig: unknown buffer_storage {self.buffer_storage!r}; "
+                f"expected one of {STORAGES}"
+            )
 
 
 class InfoGAILTrainer:
     """Trains pi(a|s,c) against expert demonstrations with InfoGAIL (or GAIL with lambda_info=0).
 
     Args:
-        env: the batched ``TransformedEnv`` the collector steps (it must contain ``latent``).
+        env: the batched ``TransformedEnv`` the collector steps (it must contain ``latent``); with
+            a ``collector`` given, a template env of the same specs (its spec gives the buffers'
+            keys and sizes).
         latent: the env's :class:`LatentCode` transform.
         policy, value, critic, posterior: the four networks (see :mod:`infogail_trl.modules`).
-        expert: expert (s, a) pairs, flat or ``[episodes, T]``; ``mode`` is never read.
+        expert: expert (s, a) pairs, flat or ``[episodes, T]``, as a TensorDict or a torchrl
+            ``ReplayBuffer`` (e.g. :func:`~infogail_trl.data.demo_replay_buffer`, memmap or not);
+            ``mode`` is never read.
         config: the hyperparameters.
         logger: a torchrl logger (``log_scalar(name, value, step)``) or None.
         run_dir: where checkpoints go (None: no checkpoints).
         evaluate_fn: ``evaluate_fn(trainer) -> dict`` called every ``eval_every`` iterations.
+        collector: a torchrl collector (e.g. from ``infogail_trl.collectors.make_collector``)
+            giving batches of whole episodes ``[n_envs, T]``; None: a single-process
+            ``Collector`` on ``env``. Its ``update_policy_weights_()`` is called after every
+            policy change and its ``shutdown()`` by :meth:`close` (the trainer is a context
+            manager, and :meth:`train` closes it on error).
+        can_terminate: whether the task's episodes can end before the horizon (crash, off-road);
+            then ``config.termination`` must say how the reward handles it (not ``"forbid"``).
+        device: where networks, losses and samples live (None: ``config.device``).
+
+    Exact resume (:meth:`load_checkpoint`) holds with the default single-process collector; the
+    RNG states of a multi-process collector's workers are not in the checkpoint.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from infogail_trl.envs import CirclesEnv
+        >>> from infogail_trl.experts import collect_circles_demos
+        >>> from infogail_trl.modules import make_critic, make_policy, make_posterior, make_value
+        >>> from infogail_trl.trainer import InfoGAILTrainer, TrainerConfig
+        >>> from infogail_trl.transforms import LatentCode
+        >>> latent = LatentCode(3)
+        >>> nets = dict(
+        ...     policy=make_policy(observation_dim=10, action_dim=2, latent_dim=3, hidden=(8,)),
+        ...     value=make_value(observation_dim=10, latent_dim=3, hidden=(8,)),
+        ...     critic=make_critic(observation_dim=10, action_dim=2, hidden=(8,)),
+        ...     posterior=make_posterior(observation_dim=10, action_dim=2, latent_dim=3,
+        ...                              hidden=(8,)))
+        >>> config = TrainerConfig(frames_per_batch=32, critic_steps=1, posterior_steps=1,
+        ...                        device="cpu", progress_bar=False)
+        >>> with InfoGAILTrainer(
+        ...     env=TransformedEnv(CirclesEnv(batch_size=4, horizon=8), latent), latent=latent,
+        ...     expert=collect_circles_demos(episodes_per_mode=1, horizon=8), config=config,
+        ...     **nets,
+        ... ) as trainer:
+        ...     stats = trainer.train_iteration()
+        >>> trainer.generated_keys, trainer.buffer_bytes_per_frame["generated"]  # 40 + 8 + 12
+        (['observation', 'action', 'latent'], 60)
     """
 
     def __init__(
@@ -153,64 +247,77 @@ class InfoGAILTrainer:
         value: TensorDictModuleBase,
         critic: TensorDictModuleBase,
         posterior: Posterior,
-        expert: TensorDictBase,
+        expert: TensorDictBase | ReplayBuffer,
         config: TrainerConfig,
         logger: Any = None,
         run_dir: str | os.PathLike | None = None,
         evaluate_fn: Callable[[InfoGAILTrainer], dict] | None = None,
+        collector: BaseCollector | None = None,
+        device: torch.device | str | None = None,
+        can_terminate: bool = False,
     ) -> None:
         config.validate()
+        if can_terminate and config.termination == "forbid":
+            raise ValueError(
+                "InfoGAILTrainer: this task's episodes can terminate early, and "
+                "trainer.termination='forbid'. " + TERMINATION_HELP
+            )
         self.config = config
+        self.device = resolve_device(config.device if device is None else device)
         self.latent = latent
-        self.policy = policy
-        self.value = value
-        self.critic = critic
-        self.posterior = posterior
+        self.policy = policy.to(self.device)
+        self.value = value.to(self.device)
+        self.critic = critic.to(self.device)
+        self.posterior = posterior.to(self.device)
         self.logger = logger
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.evaluate_fn = evaluate_fn
         self.iteration = 0
         self.frames = 0
+        self._closed = False
         self._hooks: dict[str, list[Callable[..., Any]]] = {name: [] for name in HOOKS}
         self.history: list[dict[str, float]] = []
         torch.manual_seed(config.seed)
         latent.manual_seed(config.seed)
 
         self.env = env
-        self.env.set_seed(config.seed)
-        self._check_expert(expert)
-        self.collector = Collector(
-            self.env,
-            policy,
-            frames_per_batch=config.frames_per_batch,
-            total_frames=-1,
-            reset_at_each_iter=True,
-            auto_register_policy_transforms=False,
-            exploration_type=ExplorationType.RANDOM,
-        )
+        if collector is None:
+            self.env.set_seed(config.seed)
+        self.generated_keys = self._generated_keys()
+        self.expert_keys = self._expert_keys()
+        self._check_generated_keys()
+        self._check_expert(stored_data(expert) if isinstance(expert, ReplayBuffer) else expert)
+        if collector is None:
+            collector = Collector(
+                self.env,
+                policy,
+                frames_per_batch=config.frames_per_batch,
+                total_frames=-1,
+                reset_at_each_iter=True,
+                auto_register_policy_transforms=False,
+                exploration_type=ExplorationType.RANDOM,
+                env_device=self.env.device,
+                policy_device=self.device,
+                storing_device=self.device,
+            )
+        self.collector = collector
         self._collector_iter = None
 
-        expert = expert.reshape(-1) if expert.ndim != 1 else expert
-        keys = [k for k in _GENERATED_KEYS if k in expert.keys() and k != "latent"]
-        self.expert_data = expert.select(*keys).clone()
-        self.expert_buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(self.expert_data.shape[0]),
-            batch_size=config.critic_batch_size,
-        )
-        self.expert_buffer.extend(self.expert_data)
+        self.expert_buffer, self.expert_data = self._make_expert_buffer(expert)
         capacity = config.replay_buffer_size if config.replay_buffer else config.frames_per_batch
         self.generated_buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(max(capacity, config.frames_per_batch)),
+            storage=self._storage(max(capacity, config.frames_per_batch), "generated"),
             batch_size=config.critic_batch_size,
         )
+        self._log_buffers()
 
-        self.loss = InfoGAILLoss(
-            critic,
-            posterior,
-            critic_loss=config.critic_loss,
+        self.critic_loss = CriticLoss(
+            self.critic,
+            loss_type=config.critic_loss,
             clip_value=config.critic_clip,
             gp_coef=config.critic_gp_coef,
-        )
+        ).to(self.device)
+        self.posterior_loss = PosteriorLoss(self.posterior).to(self.device)
         if config.critic_loss == "wgan":
             self.critic_optim = torch.optim.RMSprop(critic.parameters(), lr=config.critic_lr)
         else:
@@ -224,14 +331,15 @@ class InfoGAILTrainer:
             convention=config.reward_convention(),
             scale=config.critic_reward_scale,
             offset=config.critic_reward_offset,
+            normalize=config.normalize_critic_reward,
         )
         self.posterior_reward = PosteriorReward(posterior, coef=config.lambda_info)
         self.reward_augmentation = RewardAugmentation(coef=config.lambda_env)
         self.gae = GAE(
             gamma=config.gamma, lmbda=config.gae_lambda, value_network=value, average_gae=False
-        )
+        ).to(self.device)
         if config.policy_optimizer == "trpo":
-            self.trpo_loss = TRPOLoss(policy, entropy_coeff=config.entropy_coef)
+            self.trpo_loss = TRPOLoss(policy, entropy_coeff=config.entropy_coef).to(self.device)
             self.value_optim = torch.optim.Adam(value.parameters(), lr=config.value_lr)
             self.ppo_loss = None
         else:
@@ -243,8 +351,86 @@ class InfoGAILTrainer:
                 entropy_coeff=config.entropy_coef,
                 normalize_advantage=True,
                 loss_critic_type="l2",
-            )
+            ).to(self.device)
             self.ppo_optim = torch.optim.Adam(self.ppo_loss.parameters(), lr=config.ppo_lr)
+
+    # ------------------------------------------------------------------ buffers
+    def _generated_keys(self) -> list[NestedKey]:
+        """What D and Q read from generated pairs (their ``in_keys`` and the code Q scores)."""
+        latent_key = getattr(self.posterior, "latent_key", self.latent.out_key)
+        return _unique([*self.critic.in_keys, *self.posterior.in_keys, latent_key])
+
+    def _expert_keys(self) -> list[NestedKey]:
+        """What D reads from expert pairs, plus what BC reads (policy state inputs, action)."""
+        state = [k for k in self.policy.in_keys if k != self.latent.out_key]
+        return _unique([*self.critic.in_keys, *state, self.env.action_key])
+
+    def _storage(self, size: int, name: str) -> TensorStorage:
+        """A storage per ``config.buffer_storage``: on the device, or memmap files on disk."""
+        if self.config.buffer_storage == "memmap":
+            root = None
+            if self.run_dir is not None:
+                root = self.run_dir / "buffers"
+                root.mkdir(parents=True, exist_ok=True)
+            # a fresh folder per buffer: two trainers in one run folder never share files
+            scratch_dir = tempfile.mkdtemp(prefix=f"{name}-", dir=root)
+            return make_storage(size, storage="memmap", scratch_dir=scratch_dir)
+        return make_storage(size, storage="memory", device=self.device)
+
+    def _make_expert_buffer(
+        self, expert: TensorDictBase | ReplayBuffer
+    ) -> tuple[ReplayBuffer, TensorDictBase]:
+        if isinstance(expert, ReplayBuffer):
+            # Used as given (copying a memmap demo set would defeat it); samples are narrowed to
+            # the keys read before they reach the device.
+            return expert, stored_data(expert)
+        expert = expert.reshape(-1) if expert.ndim != 1 else expert
+        data = expert.select(*self.expert_keys)
+        buffer = TensorDictReplayBuffer(
+            storage=self._storage(data.shape[0], "expert"),
+            batch_size=self.config.critic_batch_size,
+        )
+        buffer.extend(data)
+        return buffer, stored_data(buffer)
+
+    @property
+    def buffer_bytes_per_frame(self) -> dict[str, int]:
+        """Bytes one frame takes in each buffer: ``{"generated": ..., "expert": ...}``."""
+        # (keys that the policy writes, not the env, are not in the template and not counted)
+        template = self.env.fake_tensordict().select(*self.generated_keys, strict=False)
+        return {
+            "generated": bytes_per_frame(template),
+            "expert": bytes_per_frame(self.expert_data[:1]),
+        }
+
+    def _log_buffers(self) -> None:
+        sizes = self.buffer_bytes_per_frame
+        gen_cap = self.generated_buffer.storage.max_size
+        extra = sorted(
+            map(str, set(self.expert_data.keys(True, True)) - set(map(_key, self.expert_keys)))
+        )
+        note = ""
+        if extra:
+            note = f" (it also stores unread keys {extra}: demo_replay_buffer(keys=...) omits them)"
+        where = self.config.buffer_storage
+        if where == "memory":
+            where = f"memory on {self.device}"
+        logger.info(
+            "InfoGAILTrainer: buffers (%s): generated %s = %d B/frame x %d frames = %.1f MB; "
+            "expert %s = %d B/frame x %d frames%s",
+            where,
+            [str(k) for k in self.generated_keys],
+            sizes["generated"],
+            gen_cap,
+            sizes["generated"] * gen_cap / 1e6,
+            [str(k) for k in self.expert_keys],
+            sizes["expert"],
+            len(self.expert_buffer),
+            note,
+        )
+
+    def _sample(self, buffer: ReplayBuffer, keys: Sequence[NestedKey], n: int) -> TensorDictBase:
+        return buffer.sample(n).select(*keys).to(self.device)
 
     def register_hook(self, name: str, fn: Callable[..., Any]) -> None:
         """Call ``fn`` at point ``name`` of every iteration (see :data:`HOOKS`)."""
@@ -257,13 +443,25 @@ class InfoGAILTrainer:
             fn(self, *args)
 
     # ------------------------------------------------------------------ the iteration, step by step
+    def _check_generated_keys(self) -> None:
+        have = set(self.env.fake_tensordict().keys(True, True)) | set(self.policy.out_keys)
+        for name, module in (("critic", self.critic), ("posterior", self.posterior)):
+            missing = [k for k in module.in_keys if _key(k) not in have]
+            if missing:
+                raise KeyError(
+                    f"InfoGAILTrainer: the {name} reads {missing}, which the env does not "
+                    f"write (its keys: {sorted(map(str, have))})"
+                )
+
     def _check_expert(self, expert: TensorDictBase) -> None:
-        needed = [k for k in self.critic.in_keys if k not in expert.keys(True)]
-        if needed:
-            raise KeyError(
-                f"InfoGAILTrainer: the expert data lacks {needed} needed by the critic "
-                f"(it has {sorted(map(str, expert.keys(True, True)))})"
-            )
+        have = expert.keys(True)
+        for name, keys in (("the critic", self.critic.in_keys), ("BC", self.expert_keys)):
+            needed = [k for k in keys if k not in have]
+            if needed:
+                raise KeyError(
+                    f"InfoGAILTrainer: the expert data lacks {needed} needed by {name} "
+                    f"(it has {sorted(map(str, expert.keys(True, True)))})"
+                )
         spec = self.env.full_observation_spec
         for key in self.critic.in_keys:
             if key in spec.keys(True) and expert.get(key).shape[-1] != spec[key].shape[-1]:
@@ -274,7 +472,7 @@ class InfoGAILTrainer:
 
     def pretrain_bc(self) -> list[float]:
         """Behaviour cloning with random codes (the authors' initialisation of the policy)."""
-        return bc_pretrain(
+        losses = bc_pretrain(
             self.policy,
             self.expert_data,
             self.latent,
@@ -282,22 +480,37 @@ class InfoGAILTrainer:
             batch_size=self.config.bc_batch_size,
             lr=self.config.bc_lr,
             seed=self.config.seed,
+            device=self.device,
         )
+        self.collector.update_policy_weights_()
+        return losses
 
     def collect(self) -> TensorDictBase:
         """One batch of trajectories ``[n_envs, T]`` from the policy (codes held per episode)."""
+        if self._closed:
+            raise RuntimeError("InfoGAILTrainer: collect() after close(): the collector is shut")
         if self._collector_iter is None:
             self._collector_iter = iter(self.collector)
-        batch = next(self._collector_iter)
+        batch = next(self._collector_iter).to(self.device)
         self.frames += batch.numel()
+        if self.config.termination == "forbid":
+            terminated = batch.get(("next", "terminated"), None)
+            if terminated is not None and bool(terminated.any()):
+                raise RuntimeError(
+                    f"InfoGAILTrainer: {int(terminated.sum())} step(s) of this batch terminated "
+                    "early, and trainer.termination='forbid' (the task said its episodes only "
+                    "end at the horizon). " + TERMINATION_HELP
+                )
         return batch
 
     def extend_generated(self, batch: TensorDictBase) -> None:
-        """Add ``batch`` to the generated-sample buffer (emptied first when RB is off)."""
+        """Add the keys D and Q read (:attr:`generated_keys`) of ``batch`` to the buffer.
+
+        The buffer is emptied first when RB is off.
+        """
         if not self.config.replay_buffer:
             self.generated_buffer.empty()
-        keys = [k for k in _GENERATED_KEYS if k in batch.keys()]
-        self.generated_buffer.extend(batch.select(*keys).reshape(-1))
+        self.generated_buffer.extend(batch.select(*self.generated_keys).reshape(-1))
 
     def critic_steps(self) -> int:
         """Critic steps this iteration: ``critic_steps`` plus a warm-up that decays to zero."""
@@ -311,12 +524,17 @@ class InfoGAILTrainer:
         """``critic_steps()`` steps of the critic on generated vs expert minibatches."""
         stats: dict[str, float] = {}
         for _ in range(self.critic_steps()):
-            out = self.loss.critic_loss(self.generated_buffer.sample(), self.expert_buffer.sample())
+            n = self.config.critic_batch_size
+            pairs = TensorDict(
+                generated=self._sample(self.generated_buffer, self.generated_keys, n),
+                expert=self._sample(self.expert_buffer, self.critic.in_keys, n),
+            )
+            out = self.critic_loss(pairs)
             self.critic_optim.zero_grad()
             out["loss_critic"].backward()
             self.critic_optim.step()
             if self.config.critic_loss == "wgan":
-                self.loss.clip_critic_weights()
+                self.critic_loss.clip_weights()
             stats = {k: float(v.detach()) for k, v in out.items()}
         return stats
 
@@ -328,8 +546,10 @@ class InfoGAILTrainer:
         """
         stats: dict[str, float] = {}
         for _ in range(self.config.posterior_steps):
-            sample = self.generated_buffer.sample(self.config.posterior_batch_size)
-            out = self.loss.posterior_loss(sample)
+            sample = self._sample(
+                self.generated_buffer, self.generated_keys, self.config.posterior_batch_size
+            )
+            out = self.posterior_loss(sample)
             self.posterior_optim.zero_grad()
             out["loss_posterior"].backward()
             self.posterior_optim.step()
@@ -340,16 +560,12 @@ class InfoGAILTrainer:
     def compute_rewards(self, batch: TensorDictBase) -> dict[str, float]:
         """Rewrite ``("next", "reward")`` with the updated D and Q (and lambda0 env reward)."""
         self.critic_reward(batch)
-        stats = {"reward_critic": float(batch["next", "reward"].mean())}
-        if self.config.normalize_critic_reward:
-            r = batch["next", "reward"]
-            batch["next", "reward"] = (r - r.mean()) / (r.std() + 1e-8)
         if self.config.lambda_info > 0:
-            before = batch["next", "reward"].clone()
             self.posterior_reward(batch)
-            stats["reward_info"] = float((batch["next", "reward"] - before).mean())
         if self.config.lambda_env != 0:
             self.reward_augmentation(batch)
+        terms = batch["next", "reward_terms"]
+        stats = {f"reward_{name}": float(terms[name].mean()) for name in terms.keys()}
         stats["reward"] = float(batch["next", "reward"].mean())
         return stats
 
@@ -359,7 +575,9 @@ class InfoGAILTrainer:
             self.gae(batch)
         flat = batch.reshape(-1)
         if self.ppo_loss is not None:
-            return self._ppo_epochs(flat)
+            stats = self._ppo_epochs(flat)
+            self.collector.update_policy_weights_()
+            return stats
         stats = trpo_step(
             self.trpo_loss,
             flat,
@@ -370,12 +588,13 @@ class InfoGAILTrainer:
             backtrack_ratio=self.config.line_search_ratio,
         )
         stats.update(self.update_value(flat))
+        self.collector.update_policy_weights_()
         return stats
 
     def update_value(self, flat: TensorDictBase) -> dict[str, float]:
         """Regress V(s, c) on the GAE value targets."""
         c = self.config
-        loss_value = torch.zeros(())
+        loss_value = torch.zeros((), device=self.device)
         target = flat.get("value_target")
         data = flat.select(*self.value.in_keys)
         for _ in range(c.value_epochs):
@@ -442,16 +661,40 @@ class InfoGAILTrainer:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=total, initial=self.iteration, desc="infogail", leave=False)
-        for _ in todo:
-            stats = self.train_iteration()
+        try:
+            for _ in todo:
+                stats = self.train_iteration()
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(
+                        {
+                            k: f"{stats[k]:.3g}"
+                            for k in ("reward", "posterior_accuracy")
+                            if k in stats
+                        }
+                    )
+        except BaseException:
+            # an error (or Ctrl-C) must not leave collector workers running
+            self.close()
+            raise
+        finally:
             if bar is not None:
-                bar.update(1)
-                bar.set_postfix(
-                    {k: f"{stats[k]:.3g}" for k in ("reward", "posterior_accuracy") if k in stats}
-                )
-        if bar is not None:
-            bar.close()
+                bar.close()
         return self.history
+
+    def close(self) -> None:
+        """Shut the collector down (its workers, if any); the trainer cannot collect after."""
+        if self._closed:
+            return
+        self._closed = True
+        self._collector_iter = None
+        self.collector.shutdown()
+
+    def __enter__(self) -> InfoGAILTrainer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def _log(self, stats: dict[str, float]) -> None:
         if self.logger is None:
@@ -477,8 +720,9 @@ class InfoGAILTrainer:
             "generated_buffer": self.generated_buffer.state_dict(),
             "rng": {
                 "torch": torch.get_rng_state(),
+                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
                 "latent": self.latent.generator.get_state(),
-                "env": _env_generators_state(self.env),
+                "env": _env_generators_state(self._stepped_env()),
             },
         }
         if self.ppo_loss is None:
@@ -505,9 +749,26 @@ class InfoGAILTrainer:
         # The collector resets every env at the start of each batch, so restoring the RNG
         # states makes the next batch the one an uninterrupted run would have collected.
         torch.set_rng_state(state["rng"]["torch"])
+        cuda = state["rng"].get("cuda")
+        if cuda is not None and torch.cuda.is_available():
+            count = torch.cuda.device_count()
+            if len(cuda) != count:
+                logger.warning(
+                    "InfoGAILTrainer: the checkpoint holds the RNG states of %d CUDA devices, "
+                    "this machine has %d: the resume is not exact",
+                    len(cuda),
+                    count,
+                )
+            for index, cuda_state in enumerate(cuda[:count]):
+                torch.cuda.set_rng_state(cuda_state, index)
         self.latent.generator.set_state(state["rng"]["latent"])
-        _set_env_generators_state(self.env, state["rng"]["env"])
+        _set_env_generators_state(self._stepped_env(), state["rng"]["env"])
         self.collector.update_policy_weights_()
+
+    def _stepped_env(self) -> EnvBase:
+        """The env the collector steps (a single-process collector's own), else ``env``."""
+        env = getattr(self.collector, "env", None)
+        return env if isinstance(env, EnvBase) else self.env
 
     def save_checkpoint(self, path: str | os.PathLike) -> Path:
         """Write the state atomically (temp file in the same folder, then ``os.replace``)."""
@@ -526,12 +787,36 @@ class InfoGAILTrainer:
         self.load_state_dict(state)
 
 
+def _key(key: NestedKey) -> NestedKey:
+    """``key`` as ``TensorDict.keys(True)`` gives it: a 1-tuple becomes its string."""
+    if isinstance(key, tuple) and len(key) == 1:
+        return key[0]
+    return key
+
+
+def _unique(keys: Sequence[NestedKey]) -> list[NestedKey]:
+    out: list[NestedKey] = []
+    for k in map(_key, keys):
+        if k not in out:
+            out.append(k)
+    return out
+
+
 def _env_generators(env: EnvBase) -> list[torch.Generator]:
+    """The base env's generator, then those of the env's LatentCode transforms."""
+    codes: list[torch.Generator] = []
     base = env
     while hasattr(base, "base_env"):
+        todo = [base.transform]
+        while todo:
+            t = todo.pop(0)
+            if isinstance(t, Compose):
+                todo[:0] = list(t.transforms)
+            elif isinstance(t, LatentCode):
+                codes.append(t.generator)
         base = base.base_env
     gen = getattr(base, "generator", None)
-    return [gen] if isinstance(gen, torch.Generator) else []
+    return ([gen] if isinstance(gen, torch.Generator) else []) + codes
 
 
 def _env_generators_state(env: EnvBase) -> list[torch.Tensor]:

@@ -11,10 +11,18 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from infogail_trl import load_run
 from infogail_trl.cli import evaluate
-from infogail_trl.cli.train import CONFIG_DIR, run_training
+from infogail_trl.cli.train import (
+    CONFIG_DIR,
+    ResumeConfigError,
+    check_resume_config,
+    config_differences,
+    run_training,
+)
+from infogail_trl.evaluation import find_latent
 
 TINY = [
     "env.n_envs=4",
@@ -71,13 +79,20 @@ def test_bc_and_gail_runs(runs):
     assert gail["algo"] == "gail"
 
 
-def test_load_run_gives_the_policy_and_an_env_factory(runs):
+def test_load_run_gives_the_policy_and_fresh_envs(runs):
     run = load_run(runs["circles"])
-    env = run.make_env(batch_size=3)
-    with run.latent.fixed(run.latent.one_hot(1)):
-        rollout = env.rollout(5, run.policy)
-    assert rollout["action"].shape == (3, 5, 2)
-    assert torch.equal(rollout["latent"][..., 1], torch.ones(3, 5))
+    assert run.task.name == "circles"
+    envs = [run.make_env(batch_size=3, code=run.latent.one_hot(k)) for k in (1, 2)]
+    envs.append(run.make_env(batch_size=2))  # any number of times, any batch size
+    with set_exploration_type(ExplorationType.RANDOM):  # sampled actions, as the metrics
+        rollouts = [env.rollout(5, run.policy) for env in envs]
+    assert rollouts[0]["action"].shape == (3, 5, 2)
+    assert torch.equal(rollouts[0]["latent"][..., 1], torch.ones(3, 5))
+    assert torch.equal(rollouts[1]["latent"][..., 2], torch.ones(3, 5))
+    assert rollouts[2]["latent"].shape == (2, 5, 3)
+    latent = find_latent(envs[2])
+    with latent.fixed(latent.one_hot(0)):
+        assert (envs[2].rollout(3, run.policy)["latent"].argmax(-1) == 0).all()
     state = torch.load(runs["circles"] / "checkpoint.pt", weights_only=False)
     for a, b in zip(run.policy.state_dict().values(), state["policy"].values(), strict=True):
         assert torch.equal(a, b)
@@ -140,3 +155,94 @@ def test_console_script_rejects_an_unknown_option(tmp_path):
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode != 0
     assert "lamda_info" in done.stderr
+
+
+def _train_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "infogail_trl.cli.train", *args]
+
+
+def _steps(csv: Path) -> list[int]:
+    return [int(line.split(",")[0]) for line in csv.read_text().splitlines()]
+
+
+def test_resume_as_written_continues_in_its_folder(runs, tmp_path):
+    """`infogail-train experiment=circles resume=.../checkpoint.pt`: same folder, logs appended."""
+    run = tmp_path / "outputs" / "circles_infogail" / "seed0_first"
+    cfg = compose_cfg("circles", runs["circles"].parent)
+    run_training(cfg, run)  # 2 iterations, checkpoint at each
+    reward_csv = run / "logs" / "scalars" / "reward.csv"
+    assert _steps(reward_csv) == [1, 2]
+    # a row logged after the last checkpoint (a killed run) is dropped on resume
+    reward_csv.write_text(reward_csv.read_text() + "3,0.5\n")
+    before = sorted(p.name for p in (tmp_path / "outputs" / "circles_infogail").iterdir())
+    common = [
+        "experiment=circles",
+        f"data_root={runs['circles'].parent}",
+        *TINY,
+        "trainer.iterations=4",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    changed = subprocess.run(
+        _train_cmd(*common, f"resume={run / 'checkpoint.pt'}", "trainer.critic_lr=0.5"),
+        capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    assert changed.returncode != 0
+    assert "trainer.critic_lr" in changed.stderr and "resume_allow_config_change" in changed.stderr
+    done = subprocess.run(
+        _train_cmd(*common, f"resume={run / 'checkpoint.pt'}"),
+        capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    after = sorted(p.name for p in (tmp_path / "outputs" / "circles_infogail").iterdir())
+    assert after == before == ["seed0_first"], "a resumed run must not open a new folder"
+    assert json.loads((run / "metrics.json").read_text())["iterations"] == 4
+    assert _steps(reward_csv) == [1, 2, 3, 4]
+    assert "iterations: 4" in (run / "config.yaml").read_text()
+
+
+def test_resume_refuses_a_changed_config_naming_the_fields(runs, tmp_path):
+    checkpoint = runs["circles"] / "checkpoint.pt"
+    root = runs["circles"].parent
+    # the budget and bookkeeping may change; the checkpoint's folder may be given instead
+    check_resume_config(compose_cfg("circles", root, "trainer.iterations=9"), checkpoint)
+    check_resume_config(compose_cfg("circles", root, "logger.backend=none"), runs["circles"])
+    changed = compose_cfg("circles", root, "trainer.lambda_info=0.5", "seed=3")
+    with pytest.raises(ResumeConfigError, match=r"\['seed', 'trainer.lambda_info'\]") as err:
+        check_resume_config(changed, checkpoint)
+    assert "trainer.lambda_info: 0.3 -> 0.5" in str(err.value)
+    with pytest.raises(ResumeConfigError, match="seed"):
+        check_resume_config(
+            compose_cfg(
+                "circles", root, "trainer.lambda_info=0.5", "seed=3",
+                "resume_allow_config_change=[trainer.lambda_info]",
+            ),
+            checkpoint,
+        )  # fmt: skip
+    check_resume_config(
+        compose_cfg(
+            "circles", root, "trainer.lambda_info=0.5", "seed=3",
+            "resume_allow_config_change=[trainer,seed]",
+        ),
+        checkpoint,
+    )  # fmt: skip
+    check_resume_config(
+        compose_cfg("circles", root, "seed=3", "resume_allow_config_change=true"), checkpoint
+    )
+    # without a config.yaml beside it, the checkpoint's own trainer config is the reference
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    (alone / "ckpt_2.pt").write_bytes(checkpoint.read_bytes())  # any file name
+    check_resume_config(compose_cfg("circles", root), alone / "ckpt_2.pt")
+    with pytest.raises(ResumeConfigError, match="trainer.critic_lr"):
+        check_resume_config(
+            compose_cfg("circles", root, "trainer.critic_lr=0.5"), alone / "ckpt_2.pt"
+        )
+
+
+def test_config_differences_and_missing_checkpoint(tmp_path):
+    diff = config_differences({"a": {"b": 1}, "c": 2}, {"a": {"b": 1}, "d": 3})
+    assert diff == {"c": (2, "<missing>"), "d": ("<missing>", 3)}
+    cmd = _train_cmd("experiment=circles", f"resume={tmp_path / 'nope' / 'checkpoint.pt'}")
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode != 0 and "no checkpoint" in done.stderr
+    assert not (tmp_path / "nope").exists() and not (tmp_path / "outputs").exists()

@@ -17,6 +17,7 @@ from infogail_trl.experiment import build_networks, trainer_config
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 CIRCLES = NOTEBOOKS / "01_circles_infogail.ipynb"
+TRANSFORMS = NOTEBOOKS / "02_transforms_in_your_agent.ipynb"
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # TrainerConfig fields the notebook sets from its budget, not from configs/
 BUDGET_FIELDS = {
@@ -38,6 +39,23 @@ print({NETWORKS_MARK!r} + json.dumps({{
     for name, net in zip({NETWORKS!r}, (policy, value, critic, posterior))
 }}))
 """
+
+
+TRANSFORMS_MARK = "NOTEBOOK_TRANSFORMS "
+# reports the env's transforms (which are the package's own) and the posterior's class
+TRANSFORMS_REPORT_CELL = f"""
+import json
+import infogail_trl.transforms
+import tensordict.nn
+print({TRANSFORMS_MARK!r} + json.dumps({{
+    "transforms": [type(t).__name__ for t in env.transform],
+    "ours": [type(t) is getattr(infogail_trl.transforms, type(t).__name__, None)
+             for t in env.transform],
+    "plain_posterior": type(posterior) is tensordict.nn.TensorDictModule,
+}}))
+"""
+# iterations of the tests' run of notebook 02: posterior accuracy 0.96-0.99 on seeds 0, 1, 2
+TRANSFORMS_ITERATIONS = 15
 
 
 def _describe(net: torch.nn.Module) -> dict:
@@ -87,22 +105,17 @@ def test_notebook_committed_without_outputs(path: Path) -> None:
     assert nb.metadata.get("kernelspec", {}).get("name") == "python3"
 
 
-@pytest.fixture(scope="module")
-def executed_circles(
-    tmp_path_factory: pytest.TempPathFactory,
-) -> tuple[nbformat.NotebookNode, Path]:
-    """The circles tutorial executed with 3 iterations and 8 envs in a fresh working dir."""
-    workdir = tmp_path_factory.mktemp("nb_circles")
+def _execute(
+    path: Path, workdir: Path, *, env: dict[str, str], report_cell: str
+) -> nbformat.NotebookNode:
+    """Runs the notebook in ``workdir`` with ``env`` set, plus an extra last reporting cell."""
     mp = pytest.MonkeyPatch()
-    mp.setenv("INFOGAIL_NB_ITERATIONS", "3")
-    mp.setenv("INFOGAIL_NB_ENVS", "8")
-    mp.setenv("INFOGAIL_NB_SEED", "0")
-    mp.setenv("INFOGAIL_NB_DATA", str(workdir / "data"))
-    mp.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+    for name, value in {**env, "MPLBACKEND": "module://matplotlib_inline.backend_inline"}.items():
+        mp.setenv(name, value)
     try:
-        nb = nbformat.read(CIRCLES, as_version=4)
-        # an extra last cell (not in the file) reports the notebook's config and networks
-        nb.cells.append(nbformat.v4.new_code_cell(REPORT_CELL))
+        nb = nbformat.read(path, as_version=4)
+        # the extra last cell (not in the file) reports what the notebook built
+        nb.cells.append(nbformat.v4.new_code_cell(report_cell))
         client = NotebookClient(
             nb,
             timeout=120,
@@ -112,11 +125,6 @@ def executed_circles(
         client.execute()  # raises CellExecutionError naming the failing cell
     finally:
         mp.undo()
-    return nb, workdir
-
-
-def test_circles_notebook_runs(executed_circles: tuple[nbformat.NotebookNode, Path]) -> None:
-    nb, workdir = executed_circles
     errors = [
         out
         for cell in nb.cells
@@ -125,6 +133,26 @@ def test_circles_notebook_runs(executed_circles: tuple[nbformat.NotebookNode, Pa
         if out.output_type == "error"
     ]
     assert not errors
+    return nb
+
+
+@pytest.fixture(scope="module")
+def executed_circles(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> tuple[nbformat.NotebookNode, Path]:
+    """The circles tutorial executed with 3 iterations and 8 envs in a fresh working dir."""
+    workdir = tmp_path_factory.mktemp("nb_circles")
+    env = {
+        "INFOGAIL_NB_ITERATIONS": "3",
+        "INFOGAIL_NB_ENVS": "8",
+        "INFOGAIL_NB_SEED": "0",
+        "INFOGAIL_NB_DATA": str(workdir / "data"),
+    }
+    return _execute(CIRCLES, workdir, env=env, report_cell=REPORT_CELL), workdir
+
+
+def test_circles_notebook_runs(executed_circles: tuple[nbformat.NotebookNode, Path]) -> None:
+    nb, workdir = executed_circles
     text = _stream_text(nb)
     # the budget came from the environment
     assert "3 iterations, 8 environments, seed 0" in text
@@ -182,3 +210,53 @@ def test_circles_notebook_builds_the_configs_networks(
             f"notebook's {name} differs from build_networks(configs/ experiment=circles): "
             "update the notebook's network cell (configs/config.yaml, model section)"
         )
+
+
+# -- 02: LatentCode and PosteriorReward in a plain torchrl PPO agent on Pendulum -----------------
+@pytest.fixture(scope="module")
+def executed_transforms(tmp_path_factory: pytest.TempPathFactory) -> nbformat.NotebookNode:
+    """Notebook 02 executed with a small budget (15 iterations: about 20 s in all)."""
+    workdir = tmp_path_factory.mktemp("nb_transforms")
+    env = {"INFOGAIL_NB_ITERATIONS": str(TRANSFORMS_ITERATIONS), "INFOGAIL_NB_SEED": "0"}
+    return _execute(TRANSFORMS, workdir, env=env, report_cell=TRANSFORMS_REPORT_CELL)
+
+
+def test_transforms_notebook_learns_distinct_behaviours(
+    executed_transforms: nbformat.NotebookNode,
+) -> None:
+    text = _stream_text(executed_transforms)
+    assert f"{TRANSFORMS_ITERATIONS} iterations, 8 environments, seed 0" in text
+    # the code is held through each episode and redrawn at resets, in a rollout and in training
+    assert "code held through each episode: True | code redrawn at resets: True" in text
+    assert f"iteration {TRANSFORMS_ITERATIONS}: reward" in text
+    # on fresh rollouts the user's posterior names the code far above chance (1/2)...
+    acc = re.search(r"posterior accuracy on fresh rollouts: ([0-9.]+) \(chance 0.50\)", text)
+    assert acc, text[-2000:]
+    assert float(acc.group(1)) > 0.75
+    # ... and the two codes push (and spin) the pendulum in opposite directions
+    per_code = re.findall(
+        r"code (\d): accuracy ([0-9.]+), mean torque ([-+][0-9.]+), "
+        r"mean angular velocity ([-+][0-9.]+) rad/s",
+        text,
+    )
+    assert [int(c[0]) for c in per_code] == [0, 1], text[-2000:]
+    (_, acc0, torque0, speed0), (_, acc1, torque1, speed1) = per_code
+    assert min(float(acc0), float(acc1)) > 0.5
+    assert float(torque0) * float(torque1) < 0 and float(speed0) * float(speed1) < 0
+    assert _images(executed_transforms) == 1
+
+
+def test_transforms_notebook_uses_our_transforms_and_a_plain_module(
+    executed_transforms: nbformat.NotebookNode,
+) -> None:
+    """The notebook's env holds the package's LatentCode and PosteriorReward, not local copies,
+    and its posterior is the user's own plain TensorDictModule."""
+    report = _marked(executed_transforms, TRANSFORMS_MARK)
+    assert report["transforms"] == [
+        "LatentCode",
+        "CatTensors",
+        "PosteriorReward",
+        "RewardAugmentation",
+    ]
+    assert report["ours"] == [True, False, True, True]
+    assert report["plain_posterior"]

@@ -23,6 +23,7 @@ def make_cfg(*overrides: str) -> DictConfig:
                 "env.n_envs=8",
                 "trainer.progress_bar=false",
                 "trainer.bc_epochs=2",
+                "++device=cpu",  # exactness on the CPU; tests/test_device.py covers CUDA
                 *overrides,
             ],
         )
@@ -166,9 +167,8 @@ def test_unknown_policy_optimizer():
         trainer_config(make_cfg("trainer.policy_optimizer=sgd"))
 
 
-def test_unknown_env_and_prior(demos):
-    with pytest.raises(ValueError, match="env.name"):
-        build_trainer(make_cfg("env.name=torcs"), expert=demos, evaluate=False)
+def test_unknown_prior(demos):
+    # (unknown tasks are the task loader's to refuse: tests/tasks/)
     with pytest.raises(ValueError, match="unknown prior"):
         build_trainer(make_cfg("latent.prior=dirichlet"), expert=demos, evaluate=False)
 
@@ -219,3 +219,165 @@ def test_hooks_see_each_iteration(demos):
     assert seen == [("collect", (8, 128)), ("rewards", True), ("iteration", 1)]
     with pytest.raises(ValueError, match="unknown hook"):
         trainer.register_hook("before_everything", print)
+
+
+# ------------------------------------------------------------------ collector integration
+
+
+class _Spy:
+    """Counts calls of a collector method, then calls through."""
+
+    def __init__(self, fn):
+        self.fn, self.calls = fn, 0
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        return self.fn(*args, **kwargs)
+
+
+@pytest.mark.parametrize("policy_opt", ["trpo", "ppo"])
+def test_weights_pushed_after_every_policy_change(demos, policy_opt):
+    trainer = small_trainer(demos, f"policy_opt={policy_opt}", "++trainer.ppo_epochs=1")
+    spy = trainer.collector.update_policy_weights_ = _Spy(trainer.collector.update_policy_weights_)
+    trainer.pretrain_bc()
+    assert spy.calls == 1
+    trainer.train_iteration()
+    trainer.train_iteration()
+    assert spy.calls == 3
+
+
+def test_close_and_context_manager_shut_the_collector_down(demos):
+    with small_trainer(demos) as trainer:
+        spy = trainer.collector.shutdown = _Spy(trainer.collector.shutdown)
+        trainer.collect()
+    assert spy.calls == 1
+    trainer.close()  # idempotent
+    assert spy.calls == 1
+    with pytest.raises(RuntimeError, match="after close"):
+        trainer.collect()
+
+
+def test_train_shuts_the_collector_down_on_error(demos):
+    trainer = small_trainer(demos)
+    spy = trainer.collector.shutdown = _Spy(trainer.collector.shutdown)
+
+    def boom(t, batch):
+        raise RuntimeError("boom")
+
+    trainer.register_hook("after_collect", boom)
+    with pytest.raises(RuntimeError, match="boom"):
+        trainer.train(2)
+    assert spy.calls == 1
+
+
+def _worker_env(seed: int):
+    from torchrl.envs import TransformedEnv
+
+    from infogail_trl.envs import CirclesEnv
+    from infogail_trl.transforms import LatentCode
+
+    return TransformedEnv(CirclesEnv(batch_size=4, horizon=32, seed=seed), LatentCode(3, seed=seed))
+
+
+def test_multisync_collector_workers_collect_with_the_current_weights(demos):
+    import dataclasses
+    import functools
+
+    from torchrl.collectors import MultiSyncCollector
+    from torchrl.envs.utils import ExplorationType
+
+    from infogail_trl.trainer import InfoGAILTrainer
+
+    template = small_trainer(demos, "env.horizon=32", "env.n_envs=4")
+    template.close()
+    parts = {k: getattr(template, k) for k in ("env", "latent", "value", "critic", "posterior")}
+    policy = template.policy
+    initial = {k: v.clone() for k, v in policy.state_dict().items()}
+    collector = MultiSyncCollector(
+        [functools.partial(_worker_env, 0), functools.partial(_worker_env, 1)],
+        policy,
+        frames_per_batch=2 * 4 * 32,
+        total_frames=-1,
+        reset_at_each_iter=True,
+        exploration_type=ExplorationType.RANDOM,
+    )
+    config = dataclasses.replace(template.config, frames_per_batch=2 * 4 * 32)
+    with InfoGAILTrainer(
+        **parts, policy=policy, expert=demos, config=config, collector=collector
+    ) as trainer:
+        trainer.pretrain_bc()
+        trainer.train_iteration()
+        batch = trainer.collect()
+        assert batch.numel() == 2 * 4 * 32
+        inputs = batch.select("observation", "latent")
+        current = policy(inputs.clone())["loc"]
+        torch.testing.assert_close(batch["loc"], current, rtol=1e-5, atol=1e-5)
+        # The check can fail: the initial weights give other actions.
+        now = {k: v.clone() for k, v in policy.state_dict().items()}
+        policy.load_state_dict(initial)
+        assert not torch.allclose(policy(inputs.clone())["loc"], current, atol=1e-3)
+        policy.load_state_dict(now)
+
+
+def test_invalid_critic_loss_and_reward_pair_is_refused():
+    with pytest.raises(ValueError, match="logit"):
+        trainer_config(make_cfg("trainer.critic_loss=wgan", "trainer.critic_reward=gan"))
+
+
+def test_reward_terms_are_each_reported_and_sum_to_the_reward(demos):
+    trainer = small_trainer(demos, "trainer.lambda_env=0.5")
+    batch = trainer.collect()
+    trainer.extend_generated(batch)
+    stats = trainer.compute_rewards(batch)
+    terms = batch["next", "reward_terms"]
+    assert sorted(terms.keys()) == ["critic", "env", "info"]
+    total = terms["critic"] + terms["info"] + terms["env"]
+    torch.testing.assert_close(batch["next", "reward"], total)
+    assert stats["reward_env"] == pytest.approx(0.5 * float(batch["next", "env_reward"].mean()))
+
+
+def test_normalisation_comes_before_the_survival_offset(demos):
+    trainer = small_trainer(
+        demos, "trainer.normalize_critic_reward=true", "trainer.critic_reward_offset=2.0"
+    )
+    batch = trainer.collect()
+    trainer.compute_rewards(batch)
+    critic_term = batch["next", "reward_terms", "critic"]
+    assert float(critic_term.mean()) == pytest.approx(2.0, abs=1e-4)
+    assert float(critic_term.std()) == pytest.approx(1.0, abs=1e-2)
+
+
+def test_terminating_tasks_need_an_explicit_choice(demos):
+    cfg = make_cfg()
+    config = trainer_config(cfg)
+    trainer = small_trainer(demos)
+    with pytest.raises(ValueError, match="survival_offset"):
+        type(trainer)(
+            env=trainer.env,
+            latent=trainer.latent,
+            policy=trainer.policy,
+            value=trainer.value,
+            critic=trainer.critic,
+            posterior=trainer.posterior,
+            expert=demos,
+            config=config,
+            can_terminate=True,
+        )
+    with pytest.raises(ValueError, match="critic_reward_offset > 0"):
+        trainer_config(make_cfg("++trainer.termination=survival_offset"))
+    ok = trainer_config(
+        make_cfg("++trainer.termination=survival_offset", "trainer.critic_reward_offset=1.0")
+    )
+    assert ok.termination == "survival_offset"
+
+
+def test_early_termination_in_a_batch_is_an_error_when_forbidden(demos):
+    trainer = small_trainer(demos)
+
+    def crash(td):
+        td["next", "terminated"][0, 5] = True
+        return td
+
+    trainer._collector_iter = iter([crash(trainer.collect())])
+    with pytest.raises(RuntimeError, match="terminated early"):
+        trainer.collect()

@@ -1,5 +1,8 @@
-# The paper's synthetic 2D task (section 4.1).
+# The paper's synthetic 2D task (section 4.1). A task is its module (`task`, the Task class's
+# import path) plus this file; nothing else names it.
+task: infogail_trl.tasks.circles:CirclesTask
 name: circles
+# envs in one env batch (per collector worker)
 n_envs: 32
 horizon: 128
 speed: 0.02

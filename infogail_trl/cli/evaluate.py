@@ -18,11 +18,11 @@ from omegaconf import OmegaConf
 
 __all__ = ["evaluate_run", "compare_runs", "metrics_table", "main"]
 
+#: Columns of ``--table``; a task's ``summary_metrics`` go after the first three.
 TABLE_COLUMNS = (
     "posterior_accuracy",
     "modes_reproduced",
     "code_consistency",
-    "circle_fit_error",
     "train_wall_time_s",
     "env_frames",
 )
@@ -46,72 +46,70 @@ def evaluate_run(
         policy=run.policy,
         posterior=run.posterior if cfg.algo.get("adversarial", True) else None,
         expert=run.expert(),
-        return_positions=True,
+        return_trajectories=True,
+        task=run.task,
     )
-    positions, code_index = metrics.pop("positions"), metrics.pop("code_index")
+    trajectories = metrics.pop("trajectories")
     previous = run.metrics or {}
     for key in ("name", "algo", "iterations", "env_frames", "train_wall_time_s", "expert_pairs"):
         if key in previous:
             metrics.setdefault(key, previous[key])
     run_dir = Path(run_dir)
-    torch.save({"positions": positions, "code_index": code_index}, run_dir / "eval_trajectories.pt")
-    fig = evaluation.trajectory_figure(
-        positions,
-        code_index,
-        run_dir / "figures" / "trajectories.png",
-        title=f"{cfg.algo.name}: trajectories by code",
-    )
+    torch.save(trajectories, run_dir / "eval_trajectories.pt")
+    figures = run.task.figures(trajectories, out_dir=run_dir / "figures", label=str(cfg.algo.name))
     evaluation.write_report(
         run_dir,
         metrics=metrics,
         config_yaml=OmegaConf.to_yaml(cfg),
-        figures=[fig],
+        figures=figures,
         title=str(cfg.get("name", run_dir.name)),
     )
     return metrics
 
 
 def compare_runs(run_dirs: Sequence[str | Path], out: str | Path) -> Path:
-    """One PNG: the expert, then each run's trajectories coloured by code (paper, Figure 2)."""
-    from infogail_trl import evaluation
+    """One PNG: the expert, then each run's trajectories coloured by code (paper, Figure 2).
+
+    The figure is the first run's task's :meth:`~infogail_trl.tasks.Task.compare_figure`.
+    """
     from infogail_trl.experiment import load_run
 
     if not run_dirs:
         raise ValueError("compare_runs: give at least one run folder")
-    panels = []
-    for i, run_dir in enumerate(run_dirs):
+    runs = []
+    first = None
+    for run_dir in run_dirs:
         run = load_run(run_dir)
+        first = first or run
         traj = Path(run_dir) / "eval_trajectories.pt"
         if not traj.is_file():
             evaluate_run(run_dir)
-        saved = torch.load(traj, weights_only=False)
-        if i == 0:
-            expert = run.expert()
-            n = min(int(run.config.eval.episodes_per_code), 10)
-            episodes = expert.get("episode") if "episode" in expert.keys() else None
-            panels.append(_expert_panel(expert, episodes, n))
-        panels.append((str(run.config.algo.name).upper(), saved["positions"], saved["code_index"]))
-    return evaluation.compare_figure(panels, out)
+        runs.append((str(run.config.algo.name).upper(), torch.load(traj, weights_only=False)))
+    return first.task.compare_figure(
+        expert=first.expert(),
+        runs=runs,
+        out=Path(out),
+        expert_per_mode=min(int(first.config.eval.episodes_per_code), 10),
+    )
 
 
-def _expert_panel(expert, episodes, per_mode: int):
-    """Expert trajectories (``per_mode`` of each mode), coloured by their true mode."""
-    if episodes is None:
-        raise ValueError("compare_runs: the expert demos carry no 'episode' index")
-    positions, labels = [], []
-    for mode in expert.get("mode").unique().tolist():
-        ids = episodes[expert.get("mode") == mode].unique()[:per_mode]
-        for e in ids.tolist():
-            steps = expert[episodes == e]
-            positions.append(steps.get("observation")[:, -2:])
-            labels.append(mode)
-    length = min(p.shape[0] for p in positions)
-    pos = torch.stack([p[:length] for p in positions])
-    return ("Expert", pos, torch.tensor(labels), "mode")
+def _table_columns(run_dirs: Sequence[str | Path]) -> tuple[str, ...]:
+    """The generic columns, with each run's task's summary metrics after the generic ones."""
+    from infogail_trl.experiment import build_task
+
+    extra: list[str] = []
+    for run_dir in run_dirs:
+        cfg_path = Path(run_dir) / "config.yaml"
+        if cfg_path.is_file():
+            for name in build_task(OmegaConf.load(cfg_path)).summary_metrics:
+                if name not in extra:
+                    extra.append(name)
+    return (*TABLE_COLUMNS[:3], *extra, *TABLE_COLUMNS[3:])
 
 
 def metrics_table(run_dirs: Sequence[str | Path]) -> str:
     """A markdown table (one row per run, then a mean per algo) of the runs' ``metrics.json``."""
+    columns = _table_columns(run_dirs)
     rows, by_algo = [], {}
     for run_dir in run_dirs:
         path = Path(run_dir) / "metrics.json"
@@ -126,15 +124,13 @@ def metrics_table(run_dirs: Sequence[str | Path]) -> str:
             return "n/a"
         return f"{v:.3f}" if isinstance(v, float) else str(v)
 
-    lines = ["| algo | seed | " + " | ".join(TABLE_COLUMNS) + " |"]
-    lines.append("|" + "---|" * (len(TABLE_COLUMNS) + 2))
+    lines = ["| algo | seed | " + " | ".join(columns) + " |"]
+    lines.append("|" + "---|" * (len(columns) + 2))
     for algo, seed, m in rows:
-        lines.append(
-            f"| {algo} | {seed} | " + " | ".join(cell(m.get(c)) for c in TABLE_COLUMNS) + " |"
-        )
+        lines.append(f"| {algo} | {seed} | " + " | ".join(cell(m.get(c)) for c in columns) + " |")
     for algo, ms in by_algo.items():
         means = []
-        for c in TABLE_COLUMNS:
+        for c in columns:
             vals = [m[c] for m in ms if isinstance(m.get(c), (int, float))]
             means.append(cell(sum(vals) / len(vals)) if vals else "n/a")
         lines.append(f"| **{algo} mean** | {len(ms)} seeds | " + " | ".join(means) + " |")

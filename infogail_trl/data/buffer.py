@@ -7,13 +7,16 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Literal
 
 import torch
+from tensordict import TensorDictBase
 from torchrl.data import (
     LazyMemmapStorage,
     LazyTensorStorage,
     RandomSampler,
+    ReplayBuffer,
     TensorDictReplayBuffer,
 )
 from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.data.replay_buffers.storages import TensorStorage
 
 from infogail_trl.data.errors import DemoCorruptError
 from infogail_trl.data.reader import (
@@ -25,7 +28,94 @@ from infogail_trl.data.reader import (
     resolve_demo_paths,
 )
 
-__all__ = ["demo_replay_buffer"]
+__all__ = ["STORAGES", "bytes_per_frame", "demo_replay_buffer", "make_storage", "stored_data"]
+
+STORAGES = ("memory", "memmap")
+
+
+def make_storage(
+    max_size: int,
+    *,
+    storage: Literal["memory", "memmap"] = "memory",
+    scratch_dir: str | os.PathLike[str] | None = None,
+    device: torch.device | str | None = None,
+) -> TensorStorage:
+    """A replay-buffer storage of ``max_size`` elements: in memory on ``device``, or memmap.
+
+    ``"memory"`` is a ``LazyTensorStorage`` on ``device`` (default CPU); ``"memmap"`` a
+    ``LazyMemmapStorage`` in ``scratch_dir`` (a temporary folder, removed at exit, by default)
+    which always lives on the CPU: move its samples to the device that reads them.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from infogail_trl.data.buffer import make_storage
+        >>> store = make_storage(8, storage="memmap")
+        >>> _ = store.set(range(2), TensorDict(x=torch.ones(2, 3), batch_size=[2]))
+        >>> type(store).__name__, store[0]["x"].tolist()
+        ('LazyMemmapStorage', [1.0, 1.0, 1.0])
+    """
+    if storage not in STORAGES:
+        raise ValueError(f"make_storage: storage must be one of {STORAGES}, got {storage!r}")
+    if int(max_size) < 1:
+        raise ValueError(f"make_storage: max_size must be >= 1, got {max_size}")
+    if storage == "memmap":
+        if device is not None and torch.device(device).type != "cpu":
+            raise ValueError(
+                f"make_storage: a memmap storage lives on the CPU, got device={device!r}"
+            )
+        return LazyMemmapStorage(
+            int(max_size), scratch_dir=None if scratch_dir is None else str(scratch_dir)
+        )
+    if scratch_dir is not None:
+        raise ValueError("make_storage: scratch_dir is only used with storage='memmap'")
+    return LazyTensorStorage(int(max_size), device="cpu" if device is None else device)
+
+
+def stored_data(buffer: ReplayBuffer) -> TensorDictBase:
+    """The filled part of ``buffer``'s storage as one TensorDict (a view: memmap stays on disk).
+
+    The ``"index"`` entry that a ``TensorDictReplayBuffer`` writes for itself is left out.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from infogail_trl.data.buffer import stored_data
+        >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+        >>> _ = rb.extend(TensorDict(x=torch.arange(4.0), batch_size=[4]))
+        >>> stored_data(rb)["x"].tolist()
+        [0.0, 1.0, 2.0, 3.0]
+    """
+    storage = buffer.storage
+    if not isinstance(storage, TensorStorage):
+        raise TypeError(
+            f"stored_data: the buffer's storage is a {type(storage).__name__}; expected a "
+            "TensorStorage (LazyTensorStorage or LazyMemmapStorage)"
+        )
+    if len(buffer) == 0:
+        raise ValueError("stored_data: the buffer is empty")
+    data = storage[: len(storage)]
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(f"stored_data: the buffer stores {type(data).__name__}, not TensorDicts")
+    return data.exclude("index")
+
+
+def bytes_per_frame(data: TensorDictBase) -> int:
+    """Bytes that one element (frame) of ``data`` takes, over all its leaves (nested included).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from infogail_trl.data.buffer import bytes_per_frame
+        >>> td = TensorDict({"obs": torch.zeros(4, 10), ("small", "frame"): torch.zeros(
+        ...     4, 3, 5, 5, dtype=torch.uint8)}, batch_size=[4])
+        >>> bytes_per_frame(td)  # 10 float32 + 75 uint8
+        115
+    """
+    frames = max(data.batch_size.numel(), 1)
+    total = sum(v.numel() * v.element_size() for v in data.values(True, True))
+    return int(total // frames)
 
 
 def demo_replay_buffer(
@@ -69,7 +159,7 @@ def demo_replay_buffer(
         >>> len(rb), rb.sample()["observation"].shape
         (16, torch.Size([4, 10]))
     """
-    if storage not in ("memory", "memmap"):
+    if storage not in STORAGES:
         raise ValueError(
             f"demo_replay_buffer: storage must be 'memory' or 'memmap', got {storage!r}"
         )
@@ -85,10 +175,7 @@ def demo_replay_buffer(
             f"demo_replay_buffer: no step matches modes={modes!r} episodes={episodes!r} in "
             f"{[str(f) for f in files]}"
         )
-    if storage == "memmap":
-        store = LazyMemmapStorage(n, scratch_dir=None if scratch_dir is None else str(scratch_dir))
-    else:
-        store = LazyTensorStorage(n)
+    store = make_storage(n, storage=storage, scratch_dir=scratch_dir)
     rb = TensorDictReplayBuffer(
         storage=store,
         sampler=sampler if sampler is not None else RandomSampler(),

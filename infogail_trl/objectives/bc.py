@@ -31,10 +31,13 @@ def bc_pretrain(
     batch_size: int = 512,
     lr: float = 1e-3,
     seed: int = 0,
+    device: torch.device | str | None = None,
 ) -> list[float]:
     """Fit the policy to expert (s, a) pairs, each given a random code from ``latent``'s prior.
 
-    Returns the mean loss of each epoch. The expert's ``mode`` labels are never read.
+    Returns the mean loss of each epoch. The expert's ``mode`` labels are never read. Minibatches
+    are moved to ``device`` (default: where the policy's parameters are), so ``expert`` may be a
+    memory-mapped TensorDict on the CPU.
 
     Example:
         >>> from infogail_trl.experts import collect_circles_demos
@@ -52,12 +55,13 @@ def bc_pretrain(
     data = expert.select(*[k for k in policy.in_keys if k != latent.out_key], "action")
     optim = torch.optim.Adam(policy.parameters(), lr=lr)
     gen = torch.Generator().manual_seed(seed)
+    device = next(policy.parameters()).device if device is None else torch.device(device)
     losses = []
     for _ in range(epochs):
         perm = torch.randperm(data.shape[0], generator=gen)
         total, count = 0.0, 0
         for idx in perm.split(batch_size):
-            batch = data[idx].clone()
+            batch = data[idx].clone().to(device)
             latent(batch)
             loss = bc_loss(policy, batch)
             optim.zero_grad()

@@ -1,36 +1,34 @@
-"""``InfoGAILLoss``: the critic loss (WGAN + clipping, WGAN-GP, GAN) and the posterior loss."""
+"""``InfoGAILLoss``: the critic loss and the posterior loss of InfoGAIL, composed."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from infogail_trl.modules.networks import scale_uint8
-from infogail_trl.modules.posterior import Posterior
+from infogail_trl.objectives.critic_loss import CRITIC_LOSSES, CriticLoss
+from infogail_trl.objectives.posterior_loss import PosteriorLoss
 
 __all__ = ["CRITIC_LOSSES", "InfoGAILLoss"]
 
-CRITIC_LOSSES = ("wgan", "wgan_gp", "gan")
-
 
 class InfoGAILLoss(LossModule):
-    """The critic and posterior objectives of InfoGAIL (paper, Algorithm 2).
+    """The critic and posterior objectives of InfoGAIL (paper, Algorithm 2), in one LossModule.
 
-    The critic D is trained to score generated pairs *high* and expert pairs *low*:
-        - ``"wgan"``: minimise ``E_E[D] - E_pi[D]``; call :meth:`clip_critic_weights` after each
-          optimiser step (the paper: RMSprop, clip 0.01);
-        - ``"wgan_gp"``: the same plus ``gp_coef * (||grad D(x_hat)|| - 1)^2`` on interpolates;
-        - ``"gan"``: binary cross-entropy with generated = 1, expert = 0 (D is a logit).
-    The reward that matches is :func:`~infogail_trl.transforms.critic_reward` (``-D`` or
-    ``-log D``). The posterior loss is ``-E_pi[log Q(c | s, a)]`` on generated pairs.
+    The composition of a :class:`~infogail_trl.objectives.CriticLoss` (:attr:`critic_objective`)
+    and a :class:`~infogail_trl.objectives.PosteriorLoss` (:attr:`posterior_objective`); a
+    trainer that steps D and Q on different batches calls those two directly.
 
-    The input tensordict holds two sub-tensordicts, ``"generated"`` and ``"expert"`` (rename them
-    with :meth:`set_keys`). Outputs: ``loss_critic``, ``loss_posterior`` and diagnostics.
+    The input tensordict holds two sub-tensordicts, ``"generated"`` (with the code) and
+    ``"expert"`` (rename them with :meth:`set_keys`): the critic loss reads both, the posterior
+    loss the generated one. Outputs: ``loss_critic``, ``loss_posterior`` and the diagnostics of
+    both (:attr:`out_keys`). ``latent_key``, ``logits_key`` and ``log_prob_key`` go to the
+    posterior loss (see :class:`~infogail_trl.objectives.PosteriorLoss`); the keys of the parts
+    are renamed on them (e.g. ``loss.critic_objective.set_keys(score=...)``).
 
     Example:
         >>> import torch
@@ -46,6 +44,8 @@ class InfoGAILLoss(LossModule):
         >>> out = loss(TensorDict(generated=gen, expert=exp))
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_critic', 'loss_posterior']
+        >>> ("generated", "latent") in loss.in_keys
+        True
     """
 
     @dataclass
@@ -66,12 +66,15 @@ class InfoGAILLoss(LossModule):
     def __init__(
         self,
         critic: TensorDictModuleBase,
-        posterior: Posterior,
+        posterior: TensorDictModuleBase,
         *,
         critic_loss: str = "wgan",
         clip_value: float = 0.01,
         gp_coef: float = 10.0,
         posterior_coef: float = 1.0,
+        latent_key: NestedKey | None = None,
+        logits_key: NestedKey | None = None,
+        log_prob_key: NestedKey | None = None,
     ) -> None:
         if critic_loss not in CRITIC_LOSSES:
             raise ValueError(
@@ -81,123 +84,93 @@ class InfoGAILLoss(LossModule):
         if critic is posterior:
             raise ValueError("InfoGAILLoss: D and Q must be separate networks (paper, 3.3)")
         super().__init__()
-        self.critic = critic
-        self.posterior = posterior
-        self.critic_loss_type = critic_loss
-        self.clip_value = float(clip_value)
-        self.gp_coef = float(gp_coef)
-        self.posterior_coef = float(posterior_coef)
-        self.score_key = critic.out_keys[0]
+        self.critic_objective = CriticLoss(
+            critic, loss_type=critic_loss, clip_value=clip_value, gp_coef=gp_coef
+        )
+        self.posterior_objective = PosteriorLoss(
+            posterior,
+            latent_key=latent_key,
+            logits_key=logits_key,
+            log_prob_key=log_prob_key,
+            coef=posterior_coef,
+        )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        keys = {k: kwargs[k] for k in ("generated", "expert") if k in kwargs}
+        if keys:
+            self.critic_objective.set_keys(**keys)
+
+    # Back-compatible attributes: the networks and options live on the two parts.
+    @property
+    def critic(self) -> TensorDictModuleBase:
+        return self.critic_objective.critic
+
+    @property
+    def posterior(self) -> TensorDictModuleBase:
+        return self.posterior_objective.posterior
+
+    @property
+    def critic_loss_type(self) -> str:
+        return self.critic_objective.loss_type
+
+    @property
+    def clip_value(self) -> float:
+        return self.critic_objective.clip_value
+
+    @property
+    def gp_coef(self) -> float:
+        return self.critic_objective.gp_coef
+
+    @property
+    def posterior_coef(self) -> float:
+        return self.posterior_objective.coef
+
+    @property
+    def score_key(self) -> NestedKey:
+        return self.critic_objective.tensor_keys.score
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        keys = [(self.tensor_keys.expert, k) for k in self.critic.in_keys]
-        keys += [(self.tensor_keys.generated, k) for k in self.critic.in_keys]
-        keys += [(self.tensor_keys.generated, self.posterior.latent_key)]
+        """The critic's inputs under both sub-tensordicts, the posterior's under ``generated``."""
+        keys = list(self.critic_objective.in_keys)
+        generated = self.tensor_keys.generated
+        for k in self.posterior_objective.in_keys:
+            key = unravel_key((generated, k))
+            if key not in keys:
+                keys.append(key)
         return keys
 
-    def _inputs(self, td: TensorDictBase, keys: list[NestedKey], what: str) -> TensorDictBase:
-        missing = [k for k in keys if k not in td.keys(True)]
-        if missing:
-            raise KeyError(
-                f"InfoGAILLoss: the {what} batch lacks {missing}; it has "
-                f"{sorted(map(str, td.keys(True, True)))}"
-            )
-        return td.select(*keys)
+    @property
+    def out_keys(self) -> list[str]:
+        return [*self.critic_objective.out_keys, *self.posterior_objective.out_keys]
 
     def score(self, td: TensorDictBase, *, what: str = "critic") -> torch.Tensor:
         """D(s, a), shape ``[..., 1]`` (``what`` names the batch in error messages)."""
-        return self.critic(self._inputs(td, list(self.critic.in_keys), what)).get(self.score_key)
+        return self.critic_objective.score(td, what=what)
 
     def critic_loss(self, generated: TensorDictBase, expert: TensorDictBase) -> TensorDictBase:
         """The critic objective on one generated and one expert minibatch."""
-        d_gen = self.score(generated, what="generated")
-        d_exp = self.score(expert, what="expert")
-        out = TensorDict(
-            critic_generated=d_gen.mean().detach(), critic_expert=d_exp.mean().detach()
-        )
-        if self.critic_loss_type == "gan":
-            bce = torch.nn.functional.binary_cross_entropy_with_logits
-            loss = bce(d_gen, torch.ones_like(d_gen)) + bce(d_exp, torch.zeros_like(d_exp))
-        else:
-            loss = d_exp.mean() - d_gen.mean()
-            out.set("wasserstein_estimate", -loss.detach())
-            if self.critic_loss_type == "wgan_gp":
-                gp = self.gradient_penalty(generated, expert)
-                out.set("gradient_penalty", gp.detach())
-                loss = loss + self.gp_coef * gp
-        out.set("loss_critic", loss)
-        return out
+        keys = self.critic_objective.tensor_keys
+        td = TensorDict()
+        td.set(keys.generated, generated)
+        td.set(keys.expert, expert)
+        return self.critic_objective(td)
 
     def gradient_penalty(self, generated: TensorDictBase, expert: TensorDictBase) -> torch.Tensor:
-        """``E[(||grad_x D(x_hat)|| - 1)^2]`` on random interpolates of the critic's inputs.
+        """The WGAN-GP penalty (see :meth:`CriticLoss.gradient_penalty`)."""
+        return self.critic_objective.gradient_penalty(generated, expert)
 
-        Both batches are flattened to pairs and the first ``min(n_generated, n_expert)`` of each
-        are mixed. uint8 images are mapped to the floats the network sees (``(x - 128) / 128``,
-        as :class:`~infogail_trl.modules.StateBody` does) before they are interpolated.
-        """
-        keys = list(self.critic.in_keys)
-        g = self._inputs(generated, keys, "generated").reshape(-1)
-        e = self._inputs(expert, keys, "expert").reshape(-1)
-        n = min(g.shape[0], e.shape[0])
-        g, e = g[:n], e[:n]
-        eps = torch.rand(n, device=g.device)
-        differentiable = torch.is_grad_enabled()
-        # The penalty needs input gradients, also when evaluated under torch.no_grad().
-        with torch.enable_grad():
-            mixed, leaves = g.empty(), []
-            for k in keys:
-                a, b = _as_float_input(g.get(k)), _as_float_input(e.get(k))
-                w = eps.reshape(n, *([1] * (a.ndim - 1)))
-                x = (w * a + (1 - w) * b).detach().requires_grad_(True)
-                mixed.set(k, x)
-                leaves.append(x)
-            score = self.critic(mixed).get(self.score_key)
-            grads = torch.autograd.grad(score.sum(), leaves, create_graph=differentiable)
-            norm = torch.cat([gr.reshape(n, -1) for gr in grads], dim=-1).norm(dim=-1)
-            return (norm - 1).pow(2).mean()
-
-    @torch.no_grad()
     def clip_critic_weights(self) -> None:
         """Clip every critic parameter to ``[-clip_value, clip_value]`` (WGAN)."""
-        for p in self.critic.parameters():
-            p.clamp_(-self.clip_value, self.clip_value)
+        self.critic_objective.clip_weights()
 
     def posterior_loss(self, generated: TensorDictBase) -> TensorDictBase:
         """``-E[log Q(c | s, a)]`` on generated pairs (their code is known)."""
-        keys = [*self.posterior.in_keys, self.posterior.latent_key]
-        td = self._inputs(generated, keys, "generated")
-        c = td.get(self.posterior.latent_key)
-        log_q = self.posterior.log_prob_from_outputs(self.posterior(td), c)
-        out = TensorDict(loss_posterior=-self.posterior_coef * log_q.mean())
-        if self.posterior.discrete:
-            hit = td.get("posterior_logits").argmax(-1) == c.argmax(-1)
-            out.set("posterior_accuracy", hit.float().mean())
-        return out
+        return self.posterior_objective(generated)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``loss_critic``, ``loss_posterior`` and diagnostics of a generated + expert batch."""
-        batches = []
-        for what, key in (
-            ("generated", self.tensor_keys.generated),
-            ("expert", self.tensor_keys.expert),
-        ):
-            sub = tensordict.get(key, None)
-            if not isinstance(sub, TensorDictBase):
-                raise KeyError(
-                    f"InfoGAILLoss: expected the {what} pairs as a sub-tensordict under {key!r} "
-                    f"(rename with set_keys({what}=...)); the input has "
-                    f"{sorted(map(str, tensordict.keys()))}"
-                )
-            batches.append(sub)
-        generated, expert = batches
-        out = self.critic_loss(generated, expert)
-        out.update(self.posterior_loss(generated))
+        out = self.critic_objective(tensordict)
+        # The critic loss has checked that both sub-tensordicts are there.
+        out.update(self.posterior_objective(tensordict.get(self.tensor_keys.generated)))
         return out
-
-
-def _as_float_input(x: torch.Tensor) -> torch.Tensor:
-    return scale_uint8(x) if x.dtype == torch.uint8 else x.float()

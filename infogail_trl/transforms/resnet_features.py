@@ -8,7 +8,9 @@ whole dataset of demonstrations (:meth:`ResNetFeatures.featurize`).
 
 from __future__ import annotations
 
+import itertools
 import os
+import shlex
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -34,6 +36,7 @@ _ARCHS = ("resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
 _LAYERS = ("layer1", "layer2", "layer3", "layer4", "avgpool")
 _STEM = ("conv1", "bn1", "relu", "maxpool")
 _LAYOUTS = ("auto", "chw", "hwc")
+_CHECK_RANGE = ("first", "always", "never")
 
 
 class ResNetWeightsError(RuntimeError):
@@ -49,20 +52,29 @@ def _tv_builder(arch: str) -> tuple[Callable[..., nn.Module], Any]:
 
 
 def _offline_help(arch: str, weights: Any, err: BaseException) -> str:
+    """What to do without internet; each command sits alone on a line and runs when pasted."""
     filename = weights.url.rsplit("/", 1)[-1]
-    hub_dir = Path(torch.hub.get_dir())
+    checkpoints = Path(torch.hub.get_dir()) / "checkpoints"
+    download = f'import torchvision; torchvision.models.{arch}(weights="{weights.name}")'
+    save = (
+        f"import torch, torchvision; torch.save(torchvision.models.{arch}("
+        f'weights="{weights.name}").state_dict(), "state_dict.pt")'
+    )
     return (
         f"ResNetFeatures: could not obtain torchvision's ImageNet weights {weights} for "
         f"'{arch}' ({type(err).__name__}: {err}). This machine may have no internet access. "
         "To supply the weights, do one of:\n"
         "  1. on a machine with internet, run\n"
-        f'       python -c "import torchvision; torchvision.models.{arch}'
-        f'(weights="{weights.name}")"\n'
-        f"     then copy the cached file '{filename}' (from that machine's "
-        "$TORCH_HOME/hub/checkpoints/, ~/.cache/torch/hub/checkpoints/ by default) to "
-        f"'{hub_dir / 'checkpoints' / filename}' here ($TORCH_HOME/hub/checkpoints/{filename});\n"
-        "  2. or pass weights=/path/to/state_dict.pt, a file written by "
-        f"torch.save(torchvision.models.{arch}(...).state_dict());\n"
+        f"       python -c {shlex.quote(download)}\n"
+        f"     then copy the cached file '{filename}' (in that machine's "
+        "$TORCH_HOME/hub/checkpoints/, ~/.cache/torch/hub/checkpoints/ by default) to this "
+        f"machine's '{checkpoints / filename}' ($TORCH_HOME/hub/checkpoints/{filename}), e.g. "
+        "from the folder holding it:\n"
+        f"       mkdir -p {shlex.quote(str(checkpoints))}\n"
+        f"       cp {shlex.quote(filename)} {shlex.quote(str(checkpoints))}/\n"
+        "  2. or write a state-dict file (on a machine with internet) with\n"
+        f"       python -c {shlex.quote(save)}\n"
+        f"     and pass weights=/path/to/state_dict.pt (a state dict of torchvision's {arch});\n"
         "  3. or pass weights=None for a randomly initialised trunk."
     )
 
@@ -198,6 +210,12 @@ class ResNetFeatures(Transform):
         batch_size: most images passed through the trunk at once.
         device: device of the trunk (``.to(device)`` moves it later). Defaults to CPU.
         del_keys: remove the in_keys (the pixels) from the data and the spec.
+        check_range: when float frames are checked to lie in ``[0, 1]`` (a check reads the
+            values back to the host: a sync when they are on a GPU). ``"first"`` (default):
+            in an environment only the first float frames of each in_key are checked, so env
+            steps run without host syncs; direct calls (``t(td)``, a replay-buffer sample,
+            :meth:`featurize`) check every batch. ``"always"``: every call checks.
+            ``"never"``: no check.
 
     Examples:
         >>> import torch
@@ -211,7 +229,7 @@ class ResNetFeatures(Transform):
         >>> t.feature_shape((3, 110, 200))
         torch.Size([256, 7, 13])
 
-        In an environment (the spec is computed by a dry run of the trunk):
+        In an environment (the spec is computed from shapes alone, on the ``meta`` device):
 
         >>> from torchrl.envs import TransformedEnv
         >>> from torchrl.envs.utils import check_env_specs
@@ -243,6 +261,7 @@ class ResNetFeatures(Transform):
         batch_size: int = 256,
         device: torch.device | str | None = None,
         del_keys: bool = False,
+        check_range: str = "first",
     ) -> None:
         if arch not in _ARCHS:
             raise ValueError(f"ResNetFeatures: unknown arch {arch!r}; valid choices: {_ARCHS}")
@@ -251,6 +270,11 @@ class ResNetFeatures(Transform):
         if pixel_layout not in _LAYOUTS:
             raise ValueError(
                 f"ResNetFeatures: unknown pixel_layout {pixel_layout!r}; valid choices: {_LAYOUTS}"
+            )
+        if check_range not in _CHECK_RANGE:
+            raise ValueError(
+                f"ResNetFeatures: unknown check_range {check_range!r}; valid choices: "
+                f"{_CHECK_RANGE}"
             )
         if resize is not None:
             if len(resize) != 2 or any(int(s) != s or s < 1 for s in resize):
@@ -285,6 +309,9 @@ class ResNetFeatures(Transform):
         self.grayscale_stack = bool(grayscale_stack)
         self.batch_size = int(batch_size)
         self.del_keys = bool(del_keys)
+        self.check_range = check_range
+        # in_keys whose float frames passed the range check in an env ("first")
+        self._range_checked: set[NestedKey] = set()
         trunk, self.weights_source = _build_trunk(arch, layer, weights)
         trunk.requires_grad_(False)
         self.trunk = trunk.eval()
@@ -345,20 +372,27 @@ class ResNetFeatures(Transform):
             )
         return pixels if layout == "chw" else pixels.movedim(-1, -3)
 
+    def _check_range(self, pixels: torch.Tensor, key: NestedKey) -> None:
+        """Float frames must lie in [0, 1]: reads two numbers back (a host sync on a GPU)."""
+        if pixels.numel() and not pixels.is_meta:
+            low, high = torch.stack(torch.aminmax(pixels)).tolist()
+            if low < -1e-4 or high > 1.0 + 1e-4:  # tolerate rounding from resizing
+                raise ValueError(
+                    f"ResNetFeatures: float entry {key!r} has values in [{low:.4g}, {high:.4g}]; "
+                    "expected [0, 1] (or pass uint8 in [0, 255])"
+                )
+
     def _preprocess(self, frames: torch.Tensor, key: NestedKey) -> torch.Tensor:
-        """``[n, c, H, W]`` raw frames -> normalised float ``[n, c, h, w]`` on the trunk."""
+        """``[n, c, H, W]`` raw frames -> normalised float ``[n, c, h, w]`` on the trunk.
+
+        Meta frames stay on the meta device (shapes only, nothing computed).
+        """
         weight = self.trunk.conv1.weight  # the trunk's device and dtype, wherever it was moved
+        device = frames.device if frames.is_meta else weight.device
         if frames.dtype == torch.uint8:
-            frames = frames.to(weight.device).to(weight.dtype).div_(255.0)
+            frames = frames.to(device).to(weight.dtype).div_(255.0)
         else:
-            frames = frames.to(weight.device, weight.dtype)
-            if frames.numel():
-                low, high = torch.aminmax(frames)
-                if low < -1e-4 or high > 1.0 + 1e-4:  # tolerate rounding from resizing
-                    raise ValueError(
-                        f"ResNetFeatures: float entry {key!r} has values in [{low.item():.4g}, "
-                        f"{high.item():.4g}]; expected [0, 1] (or pass uint8 in [0, 255])"
-                    )
+            frames = frames.to(device, weight.dtype)
         if self.crop is not None:
             top, left, height, width = self.crop
             if top + height > frames.shape[-2] or left + width > frames.shape[-1]:
@@ -377,13 +411,25 @@ class ResNetFeatures(Transform):
         loc, scale = self.loc.to(frames), self.scale.to(frames)
         return ((frames - loc) / scale).contiguous()
 
+    def _run_trunk(self, x: torch.Tensor) -> torch.Tensor:
+        if not x.is_meta:
+            return self.trunk(x)
+        # shapes only: the trunk's forward on meta copies of its parameters (no data copied)
+        state = {
+            name: tensor.to("meta")
+            for name, tensor in itertools.chain(
+                self.trunk.named_parameters(), self.trunk.named_buffers()
+            )
+        }
+        return torch.func.functional_call(self.trunk, state, (x,))
+
     def _featurize_chunk(self, chunk: torch.Tensor, key: NestedKey) -> torch.Tensor:
         """``[n, c, H, W]`` -> ``[n, *feature_shape]`` on the trunk's device."""
         n, c = chunk.shape[:2]
         if self.grayscale_stack:
             chunk = chunk.reshape(n * c, 1, *chunk.shape[-2:])
         with torch.no_grad():
-            out = self.trunk(self._preprocess(chunk, key))
+            out = self._run_trunk(self._preprocess(chunk, key))
         if self.grayscale_stack:  # k maps of C channels -> k * C channels
             out = out.reshape(n, c * out.shape[1], *out.shape[2:])
         if self.flatten:
@@ -391,10 +437,17 @@ class ResNetFeatures(Transform):
         return out
 
     def _featurize_tensor(
-        self, pixels: torch.Tensor, key: NestedKey = "pixels", *, batch_size: int | None = None
+        self,
+        pixels: torch.Tensor,
+        key: NestedKey = "pixels",
+        *,
+        batch_size: int | None = None,
+        check_range: bool = True,
     ) -> torch.Tensor:
         batch_size = self.batch_size if batch_size is None else batch_size
         frames = self._channels_first(pixels, key)
+        if check_range and frames.is_floating_point():
+            self._check_range(frames, key)
         leading = frames.shape[:-3]
         frames = frames.reshape(-1, *frames.shape[-3:])
         per_chunk = max(1, batch_size // frames.shape[1]) if self.grayscale_stack else batch_size
@@ -420,18 +473,28 @@ class ResNetFeatures(Transform):
     ) -> torch.Size:
         """The shape of the features of one frame (or stack) of ``pixel_shape``.
 
-        Exact: computed by a dry run of the trunk on zeros.
+        Exact and cheap: the trunk runs on a ``meta`` tensor (shapes only, no computation).
 
         Example:
             >>> ResNetFeatures(arch="resnet50", weights=None).feature_shape((110, 200, 3))
             torch.Size([1024, 7, 13])
         """
-        zeros = torch.zeros((1, *pixel_shape), dtype=dtype)
-        return self._featurize_tensor(zeros, "pixels").shape[1:]
+        return self._features_meta(pixel_shape, dtype=dtype).shape[1:]
+
+    def _features_meta(
+        self, pixel_shape: Sequence[int], *, dtype: torch.dtype, key: NestedKey = "pixels"
+    ) -> torch.Tensor:
+        """The features of one frame of ``pixel_shape``, as a ``[1, ...]`` meta tensor."""
+        frames = torch.empty((1, *pixel_shape), dtype=dtype, device="meta")
+        return self._featurize_tensor(frames, key)
 
     # -- tensordicts ----------------------------------------------------------------------------
     def _transform_td(
-        self, tensordict: TensorDictBase, *, batch_size: int | None = None
+        self,
+        tensordict: TensorDictBase,
+        *,
+        batch_size: int | None = None,
+        env_step: bool = False,
     ) -> TensorDictBase:
         for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
             pixels = tensordict.get(in_key, None)
@@ -442,14 +505,23 @@ class ResNetFeatures(Transform):
                     f"ResNetFeatures: entry {in_key!r} not found in the tensordict (keys: "
                     f"{sorted(map(str, tensordict.keys(True, True)))})"
                 )
-            tensordict.set(out_key, self._featurize_tensor(pixels, in_key, batch_size=batch_size))
+            check = self.check_range == "always" or (
+                self.check_range == "first"
+                and (not env_step or unravel_key(in_key) not in self._range_checked)
+            )
+            features = self._featurize_tensor(
+                pixels, in_key, batch_size=batch_size, check_range=check
+            )
+            if check and env_step and pixels.is_floating_point():
+                self._range_checked.add(unravel_key(in_key))
+            tensordict.set(out_key, features)
         if self.del_keys:
             out_keys = {unravel_key(k) for k in self.out_keys}
             tensordict.exclude(*(k for k in self.in_keys if k not in out_keys), inplace=True)
         return tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._transform_td(next_tensordict)
+        return self._transform_td(next_tensordict, env_step=True)
 
     @dispatch(source="in_keys", dest="out_keys", auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -468,7 +540,7 @@ class ResNetFeatures(Transform):
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
         with _set_missing_tolerance(self, True):
-            tensordict_reset = self._call(tensordict_reset)
+            tensordict_reset = self._transform_td(tensordict_reset, env_step=True)
         return tensordict_reset
 
     def featurize(
@@ -531,10 +603,11 @@ class ResNetFeatures(Transform):
                     f"ResNetFeatures: spec of {in_key!r} has shape {tuple(spec.shape)}, which "
                     f"does not start with the env batch dims {tuple(batch_dims)}"
                 )
-            zeros = torch.zeros(spec.shape[len(batch_dims) :], dtype=spec.dtype)
-            features = self._featurize_tensor(zeros, in_key)
+            features = self._features_meta(
+                spec.shape[len(batch_dims) :], dtype=spec.dtype, key=in_key
+            )
             observation_spec[out_key] = Unbounded(
-                shape=(*batch_dims, *features.shape), dtype=features.dtype, device=spec.device
+                shape=(*batch_dims, *features.shape[1:]), dtype=features.dtype, device=spec.device
             )
         if self.del_keys:
             out_keys = {unravel_key(k) for k in self.out_keys}

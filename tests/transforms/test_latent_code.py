@@ -310,3 +310,79 @@ def test_bad_fixed_codes():
         latent.one_hot(3)
     with pytest.raises(ValueError, match="not categorical"):
         uni.one_hot(0)
+
+
+# ------------------------------------------------------------------ torchrl API it relies on
+
+
+def test_built_on_documented_transform_hooks_only():
+    """LatentCode overrides only Transform's extension points and imports no private torchrl name.
+
+    If a torchrl upgrade renames or drops one of these hooks, this test names it (and the
+    behavioural tests above say what broke).
+    """
+    import ast
+    import inspect
+
+    from torchrl.envs.transforms import Transform
+
+    from infogail_trl.transforms import latent_code
+
+    hooks = {"_reset", "_step", "_reset_on_native_autoreset"}
+    overridden = {
+        name
+        for name in vars(LatentCode)
+        if name.startswith("_") and not name.startswith("__") and hasattr(Transform, name)
+    }
+    assert overridden == hooks, f"LatentCode overrides {overridden}, expected only {hooks}"
+    for name in (*hooks, "transform_observation_spec", "transform_state_spec", "forward"):
+        assert callable(getattr(Transform, name, None)), f"torchrl Transform lost {name!r}"
+    params = list(inspect.signature(Transform._reset).parameters)
+    assert params == ["self", "tensordict", "tensordict_reset"], params
+    params = list(inspect.signature(Transform._step).parameters)
+    assert params == ["self", "tensordict", "next_tensordict"], params
+    tree = ast.parse(inspect.getsource(latent_code))
+    private = [
+        f"{node.module}.{alias.name}"
+        for node in ast.walk(tree)
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("torchrl")
+        for alias in node.names
+        if alias.name.startswith("_") or "._" in (node.module or "")
+    ]
+    assert not private, f"latent_code imports private torchrl names: {private}"
+
+
+def test_reset_hook_sees_the_reset_mask_and_the_previous_code():
+    """The torchrl behaviour partial resets rely on: ``_reset`` gets the "_reset" mask and the
+    previous code (a state key) in its input tensordict."""
+    seen = {}
+
+    class Probe(LatentCode):
+        def _reset(self, tensordict, tensordict_reset):
+            seen["keys"] = set(tensordict.keys())
+            return super()._reset(tensordict, tensordict_reset)
+
+    env = _env(3, 50, latent=Probe(3, seed=0))
+    td = step_mdp(env.rollout(2)[..., -1])
+    td["_reset"] = torch.tensor([[True], [False], [False]])
+    env.reset(td)
+    assert {"_reset", "latent"} <= seen["keys"]
+
+
+def test_step_without_a_code_is_named():
+    env = _env(2, 4)
+    td = env.reset()
+    td["action"] = torch.zeros(2, 2)
+    with pytest.raises(KeyError, match="LatentCode: the step input lacks the code 'latent'"):
+        env.step(td.exclude("latent"))
+
+
+def test_native_autoreset_hook_redraws_like_reset():
+    latent = LatentCode(3, seed=0)
+    env = _env(4, 50, latent=latent)
+    td = step_mdp(env.rollout(2)[..., -1])
+    old = td["latent"].clone()
+    td["_reset"] = torch.tensor([[True], [False], [True], [False]])
+    out = latent._reset_on_native_autoreset(td, td.clone())
+    assert torch.equal(out["latent"][[1, 3]], old[[1, 3]])
+    assert torch.equal(out["latent"].sum(-1), torch.ones(4))

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import functools
+import shlex
+import subprocess
 import urllib.error
 
 import pytest
@@ -368,14 +370,25 @@ def test_trunk_on_cuda_output_on_input_device(r18: ResNetFeatures) -> None:
 
 # -- environments -------------------------------------------------------------------------------
 class PixelEnv(EnvBase):
-    """A tiny batched env that emits random uint8 frames under "pixels"."""
+    """A tiny batched env that emits random frames under "pixels" (uint8, or float / ``scale``)."""
 
-    def __init__(self, *, frame_shape=(3, 32, 48), batch_size=(), seed: int = 0) -> None:
-        super().__init__(batch_size=torch.Size(batch_size))
+    def __init__(
+        self,
+        *,
+        frame_shape=(3, 32, 48),
+        batch_size=(),
+        seed: int = 0,
+        dtype: torch.dtype = torch.uint8,
+        scale: float = 255.0,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__(batch_size=torch.Size(batch_size), device=device)
         shape = self.batch_size
         self.frame_shape = tuple(frame_shape)
+        self.frame_dtype, self.scale = dtype, scale
+        high = 255 if dtype == torch.uint8 else 255 / scale
         self.observation_spec = Composite(
-            pixels=Bounded(0, 255, shape=(*shape, *frame_shape), dtype=torch.uint8), shape=shape
+            pixels=Bounded(0, high, shape=(*shape, *frame_shape), dtype=dtype), shape=shape
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(*shape, 1))
         self.reward_spec = Unbounded(shape=(*shape, 1))
@@ -393,6 +406,8 @@ class PixelEnv(EnvBase):
         pixels = torch.randint(
             0, 256, (*self.batch_size, *self.frame_shape), generator=self._generator
         ).to(torch.uint8)
+        if self.frame_dtype != torch.uint8:
+            pixels = pixels.to(self.frame_dtype) / self.scale
         done = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
         return TensorDict(
             pixels=pixels,
@@ -400,6 +415,7 @@ class PixelEnv(EnvBase):
             terminated=done.clone(),
             truncated=done.clone(),
             batch_size=self.batch_size,
+            device=self.device,
         )
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -407,7 +423,7 @@ class PixelEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = self._obs()
-        out.set("reward", torch.zeros(*self.batch_size, 1))
+        out.set("reward", torch.zeros(*self.batch_size, 1, device=self.device))
         return out
 
 
@@ -473,3 +489,163 @@ def test_check_env_specs_parallel_env() -> None:
     finally:
         env.close()
         outer.close()
+
+
+# -- no host sync per step ----------------------------------------------------------------------
+@pytest.fixture
+def aminmax_calls(monkeypatch) -> list[torch.Size]:
+    """Shapes of the tensors passed to torch.aminmax (the range check's host read-back)."""
+    calls, aminmax = [], torch.aminmax
+
+    def counting(x, *args, **kwargs):
+        calls.append(x.shape)
+        return aminmax(x, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "aminmax", counting)
+    return calls
+
+
+def test_env_steps_check_the_float_range_only_once(aminmax_calls: list) -> None:
+    env = TransformedEnv(PixelEnv(dtype=torch.float32, batch_size=[2]), _transform())
+    check_env_specs(env)  # the spec alone reads no values
+    first = len(aminmax_calls)
+    assert first == 1  # check_env_specs' reset checked the first float frames
+    env.rollout(6)
+    env.rollout(4)
+    assert len(aminmax_calls) == first  # 2 resets and 10 steps later: no other check
+    # direct calls (a batch, a replay-buffer sample, featurize) check every batch
+    env.transform(pixels=torch.rand(3, 3, 32, 48))
+    env.transform.featurize(TensorDict(pixels=torch.rand(2, 3, 32, 48), batch_size=[2]))
+    assert len(aminmax_calls) == first + 2
+    # uint8 frames never need the check
+    TransformedEnv(PixelEnv(batch_size=[2]), _transform()).rollout(3)
+    assert len(aminmax_calls) == first + 2
+
+
+def test_check_range_options(aminmax_calls: list) -> None:
+    always = TransformedEnv(PixelEnv(dtype=torch.float32), _transform(check_range="always"))
+    always.rollout(5)  # a reset and 5 steps, each checked
+    assert len(aminmax_calls) == 6
+    never = TransformedEnv(
+        PixelEnv(dtype=torch.float32, scale=1.0), _transform(check_range="never")
+    )
+    never.rollout(3)  # values in [0, 255] pass unchecked
+    never.transform(pixels=torch.rand(2, 3, 32, 48))
+    assert len(aminmax_calls) == 6
+    with pytest.raises(ValueError, match=r"unknown check_range 'sometimes'.*'first', 'always'"):
+        _transform(check_range="sometimes")
+
+
+def test_out_of_range_floats_fail_at_the_first_env_call() -> None:
+    env = TransformedEnv(PixelEnv(dtype=torch.float32, scale=1.0), _transform())
+    for _ in range(2):  # a failed check does not mark the key as checked
+        with pytest.raises(ValueError, match=r"float entry 'pixels' has values in \[0, 255\]"):
+            env.reset()
+
+
+# -- the spec from shapes -----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("arch", "layer", "frame_shape", "options"),
+    [
+        ("resnet18", "layer1", (3, 64, 96), {}),
+        ("resnet18", "avgpool", (3, 60, 90), {"resize": (40, 56)}),
+        ("resnet18", "layer3", (37, 53, 3), {"crop": (1, 2, 30, 41), "resize": (33, 47)}),
+        ("resnet18", "layer2", (4, 32, 32), {"grayscale_stack": True, "flatten": True}),
+        ("resnet34", "layer4", (110, 200, 3), {"pixel_layout": "hwc"}),
+        ("resnet50", "layer3", (3, 128, 240), {"crop": (10, 20, 110, 200)}),
+    ],
+)
+def test_spec_is_computed_from_shapes_and_matches_the_output(
+    arch: str, layer: str, frame_shape: tuple, options: dict
+) -> None:
+    t = ResNetFeatures(arch=arch, layer=layer, weights=None, **options)
+    devices = []
+    t.trunk.register_forward_pre_hook(lambda module, args: devices.append(args[0].device.type))
+    env = TransformedEnv(PixelEnv(frame_shape=frame_shape, batch_size=[2]), t)
+    spec = env.observation_spec["features"]
+    shape = t.feature_shape(frame_shape)
+    assert devices and set(devices) == {"meta"}  # the trunk ran, on shapes only
+    assert spec.shape == (2, *shape) and spec.dtype == torch.float32
+    out = env.reset()["features"]
+    assert devices[-1] == "cpu"
+    assert out.shape == spec.shape and out.dtype == spec.dtype
+    assert spec.is_in(out)
+
+
+# -- the help text's commands run when pasted ---------------------------------------------------
+def test_offline_help_commands_run_when_pasted(monkeypatch, tmp_path) -> None:
+    def offline(*args, **kwargs):
+        raise urllib.error.URLError("no network (test)")
+
+    torch_home = tmp_path / "it's a torch home"  # a quote and a space, to test the quoting
+    monkeypatch.setenv("TORCH_HOME", str(torch_home))
+    monkeypatch.setattr(torchvision.models._api, "load_state_dict_from_url", offline)
+    with pytest.raises(ResNetWeightsError) as info:
+        ResNetFeatures(arch="resnet18", layer="layer1", weights="IMAGENET1K_V1")
+    commands = [ln.strip() for ln in str(info.value).splitlines() if ln.startswith(" " * 7)]
+    assert [c.split()[0] for c in commands] == ["python", "mkdir", "cp", "python"]
+    for command in commands:
+        syntax = subprocess.run(["bash", "-n", "-c", command], capture_output=True, text=True)
+        assert syntax.returncode == 0, (command, syntax.stderr)
+    # the python -c code, as bash passes it, runs (offline: the builder records its weights)
+    seen = []
+    builder = torchvision.models.resnet18
+
+    def resnet18(*, weights=None):
+        seen.append(torchvision.models.ResNet18_Weights.verify(weights))
+        return builder(weights=None)
+
+    monkeypatch.setattr(torchvision.models, "resnet18", resnet18)
+    monkeypatch.chdir(tmp_path)
+    for command in (commands[0], commands[3]):
+        argv = shlex.split(command)
+        assert argv[:2] == ["python", "-c"] and len(argv) == 3, argv
+        exec(compile(argv[2], "<help command>", "exec"), {})
+    assert seen == [torchvision.models.ResNet18_Weights.IMAGENET1K_V1] * 2
+    # the state-dict file it writes is one the transform loads
+    ResNetFeatures(arch="resnet18", layer="layer1", weights="state_dict.pt")
+    # mkdir and cp put the cached file where torchvision looks for it
+    filename = torchvision.models.ResNet18_Weights.IMAGENET1K_V1.url.rsplit("/", 1)[-1]
+    (tmp_path / filename).write_bytes(b"weights")
+    for command in commands[1:3]:
+        subprocess.run(["bash", "-c", command], check=True, cwd=tmp_path)
+    assert (torch_home / "hub" / "checkpoints" / filename).read_bytes() == b"weights"
+
+
+# -- devices ------------------------------------------------------------------------------------
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_trunk_follows_its_module_device_both_ways(r18: ResNetFeatures) -> None:
+    t = _transform()
+    t.load_state_dict(r18.state_dict())
+    frames = _frames(3, 3, 32, 48)
+    expected = r18(pixels=frames)
+    t.to("cuda")
+    assert {p.device.type for p in t.parameters()} == {"cuda"}
+    assert {b.device.type for b in t.buffers()} == {"cuda"}
+    assert t(pixels=frames).device.type == "cpu"
+    torch.testing.assert_close(t(pixels=frames), expected, rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(t(pixels=frames.cuda()).cpu(), expected, rtol=1e-3, atol=1e-3)
+    assert t.feature_shape((3, 32, 48)) == expected.shape[1:]  # meta, from a CUDA trunk
+    t.to("cpu")  # and back: nothing kept the CUDA device
+    torch.testing.assert_close(t(pixels=frames), expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_env_steps_have_no_host_sync() -> None:
+    env = TransformedEnv(
+        PixelEnv(dtype=torch.float32, batch_size=[2], device="cuda"), _transform(device="cuda")
+    )
+    check_env_specs(env)
+    assert env.observation_spec["features"].device.type == "cuda"
+    td = env.rollout(2)  # the first float frames were range-checked here
+    assert td["next", "features"].device.type == "cuda"
+    frames = torch.rand(2, 3, 32, 48, device="cuda")
+    nxt = TensorDict(pixels=frames, batch_size=[2], device="cuda")
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        for _ in range(3):  # what TransformedEnv.step runs after the base env's step
+            out = env.transform._step(td[:, 0], nxt.clone())
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    torch.testing.assert_close(out["features"], env.transform(pixels=frames))

@@ -1,0 +1,67 @@
+"""Evaluation of a trained InfoGAIL run: task-blind parts, and the circles task's metrics.
+
+Codes are not identifiable (InfoGAIL may learn code 2 for the expert's mode 0), so every score
+first matches codes to modes one-to-one (Hungarian matching) and scores under the best
+matching, as the paper's Table 1 does. One job per module:
+
+- :mod:`~infogail_trl.evaluation.matching`: :func:`posterior_accuracy` (Q's code on expert
+  pairs against the true modes) and :func:`code_mode_metrics` (modes reproduced, code
+  consistency from the mode each rollout followed).
+- :mod:`~infogail_trl.evaluation.rollouts`: :func:`rollout_codes`, rollouts with fixed codes.
+- :mod:`~infogail_trl.evaluation.evaluate`: :func:`evaluate_codes`, both of the above with a
+  task's mode metrics, as one JSON-serialisable dict.
+- :mod:`~infogail_trl.evaluation.figures`: :func:`plot_trajectories`,
+  :func:`trajectory_figure`, :func:`compare_figure` (PNG, no pyplot).
+- :mod:`~infogail_trl.evaluation.report`: :func:`write_report` (``report.md``,
+  ``metrics.json``).
+- :mod:`~infogail_trl.evaluation.circles`: the circles task's metrics (:func:`fit_circle`,
+  :func:`circle_mode_metrics`, :func:`trajectory_positions`, :func:`evaluate_circles`), used by
+  :class:`~infogail_trl.tasks.circles.CirclesTask`.
+"""
+
+from infogail_trl.evaluation.circles import (
+    DEGENERATE_RADIUS,
+    circle_mode_metrics,
+    evaluate_circles,
+    fit_circle,
+    trajectory_positions,
+)
+from infogail_trl.evaluation.evaluate import ModeMetrics, evaluate_codes
+from infogail_trl.evaluation.figures import (
+    compare_figure,
+    new_figure,
+    plot_trajectories,
+    save_figure,
+    trajectory_figure,
+)
+from infogail_trl.evaluation.matching import (
+    CodePredictor,
+    code_mode_metrics,
+    match_codes,
+    posterior_accuracy,
+)
+from infogail_trl.evaluation.report import REQUIRED_METRICS, write_report
+from infogail_trl.evaluation.rollouts import find_latent, rollout_codes
+
+__all__ = [
+    "DEGENERATE_RADIUS",
+    "REQUIRED_METRICS",
+    "CodePredictor",
+    "ModeMetrics",
+    "circle_mode_metrics",
+    "code_mode_metrics",
+    "compare_figure",
+    "evaluate_circles",
+    "evaluate_codes",
+    "find_latent",
+    "fit_circle",
+    "match_codes",
+    "new_figure",
+    "plot_trajectories",
+    "posterior_accuracy",
+    "rollout_codes",
+    "save_figure",
+    "trajectory_figure",
+    "trajectory_positions",
+    "write_report",
+]

@@ -6,14 +6,23 @@ frames (``--frames``, both by default): ``rendered``, a road scene of flat colou
 lane marks and moving cars like highway-env's frames, and ``noisy``, the same with +-3 levels of
 sensor noise on every pixel (camera-like: it compresses about 2:1).
 
-For each MCAP compression it measures writing (``DemoWriter``, Foxglove image channel
-included), reading everything into one TensorDict (``load_demos``), streaming episode by
-episode (``iter_episodes``), the file size against the raw bytes, and the peak memory of a
-streaming read (tracemalloc, separate pass); and the same data through ``numpy.savez`` /
-``numpy.load`` and ``torch.save`` / ``torch.load``. Every file is read after it is written (the
-page cache is warm for all formats alike); reads are timed round-robin over the formats,
-``--repeat`` (5) rounds, best time kept, so that load from other processes on a shared machine
-hits every format alike. Ratios are printed against ``numpy.load`` (target: MCAP within 3x)
+For each format version (``--format-version``: 1, the raw tensor payloads plus a base64 JSON
+Foxglove copy of each frame; 2, protobuf tensors and ``foxglove.RawImage`` frames, the only copy)
+and MCAP compression it measures writing (``DemoWriter``), reading everything into one
+TensorDict (``load_demos``, every check on), streaming episode by episode (``iter_episodes``),
+the file size against the raw bytes, and the peak memory of a streaming read (tracemalloc,
+separate pass); and the same data through ``numpy.savez`` / ``numpy.load`` and ``torch.save`` /
+``torch.load``. Then (``--readers``, on by default) the ``mcap`` package's own readers on the
+default-compression files, in the same round-robin: ``make_reader(...).iter_messages()``
+seeking (summary, log-time order) and streaming (a non-seekable stream: file order), CRC
+validation on and off, and ``iter_decoded_messages`` with ``mcap-protobuf-support`` (version 2:
+protobuf decoded to Python objects, no tensors assembled); every library row only touches each
+message's bytes, so it is a lower bound on a reader built on it.
+
+Every file is read after it is written (the page cache is warm for all formats alike); reads
+are timed round-robin over the formats, ``--repeat`` (5) rounds, best time kept, so that load
+from other processes on a shared machine hits every format alike. Ratios are printed against
+``numpy.load`` (target: MCAP within 3x)
 and against the ~50 steps/s at which highway-env renders frames here (target: 10x faster).
 
 Run: ``.venv/bin/python bench/demos.py [--steps 2000] [--frames rendered] [--compression lz4]``.
@@ -23,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import io
 import os
 import shutil
 import tempfile
@@ -35,6 +45,12 @@ import torch
 from tensordict import TensorDict
 
 from infogail_trl.data import DemoWriter, iter_episodes, load_demos
+
+try:  # the format's own library, for the reader comparison
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+except ImportError:  # pragma: no cover - both are dependencies of the package
+    make_reader = DecoderFactory = None
 
 H, W = 110, 200
 ENV_STEPS_PER_S = 50.0  # highway-fast-v0 on one core of this machine (shared/REFERENCE.md)
@@ -99,6 +115,52 @@ def peak_memory(fn: Callable[[], object]) -> int:
         tracemalloc.stop()
 
 
+class _Stream(io.RawIOBase):
+    """A file seen as a non-seekable stream (what ``make_reader`` streams from)."""
+
+    def __init__(self, path: str) -> None:
+        self._f = open(path, "rb")  # noqa: SIM115
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        return self._f.readinto(b)
+
+    def close(self) -> None:
+        self._f.close()
+        super().close()
+
+
+def library_reads(path: str, version: int) -> dict[str, Callable[[], object]]:
+    """The mcap package's readers over every message of ``path`` (bytes touched, no tensors)."""
+    if make_reader is None:
+        return {}
+
+    def messages(*, seeking: bool, crcs: bool) -> int:
+        with open(path, "rb") if seeking else _Stream(path) as f:
+            reader = make_reader(f, validate_crcs=crcs)
+            return sum(len(m.data) for _, _, m in reader.iter_messages(log_time_order=seeking))
+
+    out: dict[str, Callable[[], object]] = {
+        "mcap seeking, CRCs": lambda: messages(seeking=True, crcs=True),
+        "mcap seeking, no CRCs": lambda: messages(seeking=True, crcs=False),
+        "mcap streaming, CRCs": lambda: messages(seeking=False, crcs=True),
+        "mcap streaming, no CRCs": lambda: messages(seeking=False, crcs=False),
+    }
+    if version >= 2 and DecoderFactory is not None:
+
+        def decoded() -> int:
+            with open(path, "rb") as f:
+                reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+                channels = reader.get_summary().channels.values()
+                topics = [c.topic for c in channels if c.message_encoding == "protobuf"]
+                return sum(1 for _ in reader.iter_decoded_messages(topics=topics))
+
+        out["mcap iter_decoded_messages"] = decoded
+    return out
+
+
 def run(kind: str, args: argparse.Namespace, scratch: str) -> None:
     n, length = args.steps, args.episode_length
     rng = np.random.default_rng(1)
@@ -126,12 +188,18 @@ def run(kind: str, args: argparse.Namespace, scratch: str) -> None:
     }
     streams: dict[str, Callable[[], object]] = {}
     peaks: dict[str, int] = {}
-    for compression in args.compression:
-        name, path = f"MCAP {compression}", os.path.join(scratch, f"demo-{compression}.mcap")
+    library: dict[str, Callable[[], object]] = {}
+    for version, compression in [(v, c) for v in args.format_version for c in args.compression]:
+        name = f"MCAP v{version} {compression}"
+        path = os.path.join(scratch, f"demo-v{version}-{compression}.mcap")
 
-        def write(path=path, compression=compression) -> None:
+        def write(path=path, compression=compression, version=version) -> None:
             with DemoWriter(
-                path, compression=compression, chunk_size=args.chunk_size, overwrite=True
+                path,
+                compression=compression,
+                chunk_size=args.chunk_size,
+                overwrite=True,
+                format_version=version,
             ) as w:
                 for start in range(0, n, length):
                     part = {k: v[start : start + length] for k, v in tensors.items()}
@@ -146,12 +214,16 @@ def run(kind: str, args: argparse.Namespace, scratch: str) -> None:
         reads[name] = lambda path=path: load_demos(path)
         streams[name] = lambda path=path: sum(ep.batch_size[0] for ep in iter_episodes(path))
         peaks[name] = peak_memory(lambda path=path: [None for _ in iter_episodes(path)])
-    read_s = best_times(reads, args.repeat)
+        if args.readers and compression == "lz4":  # what DemoWriter's "auto" picks for frames
+            for reader, fn in library_reads(path, version).items():
+                library[f"{reader} (v{version} lz4)"] = fn
+                peaks[f"{reader} (v{version} lz4)"] = peak_memory(fn)
+    read_s = best_times({**reads, **library}, args.repeat)
     stream_s = best_times(streams, args.repeat)
     t_numpy = read_s["numpy.savez/load"]
 
     head = (
-        f"{'format':<18}{'write st/s':>11}{'write MB/s':>11}{'read st/s':>11}{'read MB/s':>10}"
+        f"{'format':<20}{'write st/s':>11}{'write MB/s':>11}{'read st/s':>11}{'read MB/s':>10}"
         f"{'stream st/s':>12}{'size/raw':>10}{'stream peak MB':>15}{'read/numpy':>11}"
     )
     print(head)
@@ -161,10 +233,21 @@ def run(kind: str, args: argparse.Namespace, scratch: str) -> None:
         stream = f"{n / stream_s[name]:>12.0f}" if name in stream_s else f"{'-':>12}"
         peak = f"{peaks[name] / 1e6:>15.1f}" if name in peaks else f"{'-':>15}"
         print(
-            f"{name:<18}{n / t_w:>11.0f}{mb / t_w:>11.0f}{n / t_r:>11.0f}{mb / t_r:>10.0f}"
+            f"{name:<20}{n / t_w:>11.0f}{mb / t_w:>11.0f}{n / t_r:>11.0f}{mb / t_r:>10.0f}"
             f"{stream}{sizes[name] / raw_bytes:>10.3f}{peak}{t_r / t_numpy:>10.2f}x"
         )
     print("(DemoWriter's default compression, 'auto', picks lz4 for this data: frames)")
+    if library:
+        print(
+            f"\n{'reader, every message of the file':<48}{'steps/s':>9}{'MB/s':>7}"
+            f"{'peak MB':>9}{'time/numpy':>11}"
+        )
+        for name in library:
+            t_r = read_s[name]
+            print(
+                f"{name:<48}{n / t_r:>9.0f}{mb / t_r:>7.0f}{peaks[name] / 1e6:>9.1f}"
+                f"{t_r / t_numpy:>10.2f}x"
+            )
     for name in streams:
         t_r = read_s[name]
         ok = "ok" if n / t_r >= 10 * ENV_STEPS_PER_S and t_r <= 3 * t_numpy else "MISSED"
@@ -181,6 +264,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episode-length", type=int, default=200)
     parser.add_argument("--frames", nargs="+", choices=["rendered", "noisy"], default=None)
     parser.add_argument("--compression", nargs="+", default=["zstd", "lz4", "none"])
+    parser.add_argument("--format-version", nargs="+", type=int, default=[1, 2])
+    parser.add_argument(
+        "--readers",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also time the mcap package's readers on the lz4 files",
+    )
     parser.add_argument("--chunk-size", type=int, default=1 << 20)
     parser.add_argument("--repeat", type=int, default=5, help="read rounds (best time kept)")
     parser.add_argument("--dir", default=None, help="scratch folder (a temporary one by default)")

@@ -32,6 +32,9 @@ trainer:
   critic_reward: gan_logit   # auto | wgan (-D) | gan (-log D) | gan_logit
   critic_reward_scale: 1.0
   critic_reward_offset: 0.0
+  # episodes that end early (driving: crash, off-road): forbid | survival_offset (needs
+  # critic_reward_offset > 0: the authors' constant per step alive)
+  termination: forbid
   normalize_critic_reward: false
   entropy_coef: 0.0
   # behaviour cloning with random codes (the policy's initialisation)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+import infogail_trl.tasks.driving  # noqa: F401  (registers the pass and turn recorders)
 from infogail_trl.data import (
     DemoFormatError,
     available_recorders,

@@ -14,6 +14,7 @@ from infogail_trl.data.buffer import demo_replay_buffer
 from infogail_trl.data.errors import (
     DemoCorruptError,
     DemoFormatError,
+    DemoIntegrityWarning,
     DemoSchemaError,
     DemoTruncatedError,
     DemoVersionError,
@@ -47,6 +48,7 @@ __all__ = [
     "DemoCorruptError",
     "DemoFormatError",
     "DemoInfo",
+    "DemoIntegrityWarning",
     "DemoSchemaError",
     "DemoTruncatedError",
     "DemoTruncatedWarning",

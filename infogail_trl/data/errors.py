@@ -4,8 +4,10 @@ Every error names the file and what is wrong. All of them are :class:`DemoFormat
 :class:`ValueError`, so ``except DemoFormatError`` catches any bad-input case.
 
 Example:
-    >>> from infogail_trl.data import DemoFormatError, DemoTruncatedError
+    >>> from infogail_trl.data import DemoFormatError, DemoIntegrityWarning, DemoTruncatedError
     >>> issubclass(DemoTruncatedError, DemoFormatError) and issubclass(DemoFormatError, ValueError)
+    True
+    >>> issubclass(DemoIntegrityWarning, UserWarning)
     True
 """
 
@@ -16,6 +18,7 @@ import os
 __all__ = [
     "DemoCorruptError",
     "DemoFormatError",
+    "DemoIntegrityWarning",
     "DemoSchemaError",
     "DemoTruncatedError",
     "DemoVersionError",
@@ -58,3 +61,9 @@ class DemoSchemaError(DemoFormatError):
 
 class DemoVersionError(DemoFormatError):
     """The file's ``format_version`` is missing, malformed, or newer than this reader."""
+
+
+class DemoIntegrityWarning(UserWarning):
+    """Data that a file cannot vouch for: it loaded, but the file offers no check that it is right
+    (a chunk without CRC in a file without data-section CRC), or episodes may be missing (gaps in
+    the episode indices of a file that another program wrote)."""

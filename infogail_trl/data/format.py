@@ -6,7 +6,7 @@ encodings, the tensor payload header, the dtype table, the metadata codec and th
 Example:
     >>> from infogail_trl.data.format import FORMAT_VERSION, key_to_topic, dtype_name
     >>> FORMAT_VERSION, key_to_topic(("next", "observation"))
-    (1, '/infogail/data/next/observation')
+    (2, '/infogail/data/next/observation')
     >>> import torch
     >>> dtype_name(torch.bfloat16)
     'bfloat16'
@@ -32,6 +32,7 @@ __all__ = [
     "IMAGE_PREFIX",
     "METADATA_NAME",
     "PAYLOAD_HEADER",
+    "READABLE_VERSIONS",
     "TENSOR_ENCODING",
     "TENSOR_PREFIX",
     "TENSOR_SCHEMA_ENCODING",
@@ -45,8 +46,11 @@ __all__ = [
     "tensor_schema",
 ]
 
-#: Version of the layout described in ``docs/demo_format.md``. A reader refuses a newer one.
-FORMAT_VERSION = 1
+#: Version of the layout described in ``docs/demo_format.md`` that the writer writes by default.
+FORMAT_VERSION = 2
+
+#: Versions this package reads and writes (``DemoWriter(format_version=...)``); others are refused.
+READABLE_VERSIONS = (1, 2)
 
 #: Name of the MCAP metadata record that holds the file-level metadata.
 METADATA_NAME = "infogail.demo"

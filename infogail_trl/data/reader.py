@@ -9,7 +9,12 @@ Three ways in, all filtered by key, mode and episode:
 Every loaded step carries ``"episode"`` (episode id) and ``"step"`` (index in its episode). A
 file whose writer died yields all of its complete episodes and a :class:`DemoTruncatedWarning`
 that says how many were lost; any other damage raises a
-:class:`~infogail_trl.data.DemoFormatError` naming the file.
+:class:`~infogail_trl.data.DemoFormatError` naming the file. Reading checks everything a file
+offers (``docs/demo_format.md``, section 7): chunk CRCs, the data-section CRC, the summary
+against the data, channel declarations (key against topic), each step's place (payload header
+or sequence, and log time) and the episode sequence; in files this project wrote a CRC of 0 is
+damage. Gaps in the episode indices of another program's file, or data no CRC covers, give a
+:class:`~infogail_trl.data.DemoIntegrityWarning`.
 """
 
 from __future__ import annotations
@@ -18,7 +23,6 @@ import glob
 import json
 import os
 import warnings
-import zlib
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +33,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from infogail_trl.data import codecs
 from infogail_trl.data import format as fmt
 from infogail_trl.data._scan import (
     MAGIC,
@@ -41,6 +46,7 @@ from infogail_trl.data._scan import (
 )
 from infogail_trl.data.errors import (
     DemoCorruptError,
+    DemoIntegrityWarning,
     DemoSchemaError,
     DemoTruncatedError,
     DemoVersionError,
@@ -61,6 +67,7 @@ __all__ = [
 ]
 
 OnTruncated = Literal["warn", "raise", "ignore"]
+_PROJECT = "infogail-trl"  # the writer's metadata "project": such files have every CRC
 PathsLike = str | os.PathLike[str] | Iterable[str | os.PathLike[str]]
 KeyLike = str | tuple[str, ...]
 
@@ -99,8 +106,9 @@ class _Open:
     mode: int | None
     mode_name: str | None
     keep: bool
+    tick: int  # global step of the episode's step 0
     counts: dict[int, int] = field(default_factory=dict)
-    payloads: dict[int, list[memoryview]] = field(default_factory=dict)
+    payloads: dict[int, list[memoryview | np.ndarray]] = field(default_factory=dict)
 
 
 @dataclass
@@ -109,7 +117,7 @@ class _Episode:
     mode: int | None
     mode_name: str | None
     length: int
-    payloads: dict[int, list[memoryview]]
+    payloads: dict[int, list[memoryview | np.ndarray]]  # v1: raw bytes; v2: decoded arrays
 
 
 def _check_on_truncated(on_truncated: str) -> None:
@@ -152,6 +160,7 @@ class _FileReader:
                 wanted=None if scope == "all" else self._wanted,
                 known_channels=self._is_known,
                 validate_crcs=validate_crcs,
+                data_crc=scope != "count",
             )
             if on_truncated == "raise" and not self._scanner.state.tail_complete:
                 size = self._scanner.state.size
@@ -167,11 +176,23 @@ class _FileReader:
             self._schemas: dict[int, Schema] = {}
             self._channels: dict[int, Channel] = {}
             self._tensor: dict[int, KeySpec] = {}
+            self._codecs: dict[int, codecs.ChannelCodec] = {}  # v2 data channels
+            # CHW image channels of v2 files: kept in the file's HWC order (a copy without
+            # transposing), returned as a [N, C, H, W] view of it (channels_last strides)
+            self.hwc: set[int] = set()
             self._by_key: dict[tuple[str, ...], int] = {}
             self._images: dict[tuple[str, ...], str] = {}
             self._collect: set[int] = set()
             self._episode_channel: int | None = None
             self.metadata = self._read_metadata()
+            # Files this project wrote have every CRC and exact log times: hold them to that.
+            self.strict = self.metadata.get("project") == _PROJECT
+            self._scanner.require_crcs = self.strict
+            step_ns = self.metadata.get("step_duration_ns")
+            self._step_ns = step_ns if isinstance(step_ns, int) and step_ns > 0 else None
+            self.version: int = self.metadata["format_version"]
+            # Log times are the per-step index: checked in v2 files and in files we wrote.
+            self._timed = self._step_ns is not None and (self.strict or self.version >= 2)
         except BaseException:
             self.close()
             raise
@@ -189,11 +210,14 @@ class _FileReader:
         self._select: Callable[[int, int | None, str | None], bool] | None = None
         self._current: _Open | None = None
         self._last = -1
+        self._tick = 0  # global steps before the next episode (section 5 of the format)
 
     # ------------------------------------------------------------------ helpers
     def close(self) -> None:
         if self._records is not None:
             self._records.close()  # type: ignore[attr-defined]
+        if hasattr(self, "_scanner"):
+            self._scanner.close()
         self._file.close()
 
     def _corrupt(self, problem: str) -> DemoCorruptError:
@@ -255,11 +279,11 @@ class _FileReader:
             version = raw
         if not isinstance(version, int) or isinstance(version, bool) or version < 1:
             raise DemoVersionError(self.path, f"malformed format_version {raw!r}")
-        if version > fmt.FORMAT_VERSION:
+        if version not in fmt.READABLE_VERSIONS:
             raise DemoVersionError(
                 self.path,
-                f"format_version {version} is newer than this reader's ({fmt.FORMAT_VERSION}): "
-                "upgrade infogail-trl to read it",
+                f"format_version {version} is newer than this reader's (it reads "
+                f"{', '.join(map(str, fmt.READABLE_VERSIONS))}): upgrade infogail-trl to read it",
             )
         try:
             return fmt.decode_metadata(entries)
@@ -279,8 +303,15 @@ class _FileReader:
             if old != ch:
                 raise self._corrupt(f"channel id {ch.id} is declared twice, differently")
             return
-        if ch.message_encoding == fmt.TENSOR_ENCODING:
-            spec = self._tensor_spec(ch)
+        data_channel = ch.message_encoding == fmt.TENSOR_ENCODING or (
+            ch.topic.startswith(fmt.TENSOR_PREFIX) and codecs.is_v2_channel(ch)
+        )
+        if data_channel:
+            if ch.message_encoding == fmt.TENSOR_ENCODING:
+                spec = self._tensor_spec(ch)
+                self._check_topic(ch, spec.key, fmt.TENSOR_PREFIX)
+            else:
+                spec = self._v2_spec(ch)
             if spec.key in self._by_key:
                 raise DemoSchemaError(self.path, f"key {spec.key} has two channels")
             if self._sealed:
@@ -299,10 +330,42 @@ class _FileReader:
             self._episode_channel = ch.id
         elif ch.topic.startswith(fmt.IMAGE_PREFIX) and "key" in ch.metadata:
             try:
-                self._images[fmt.normalize_key(json.loads(ch.metadata["key"]))] = ch.topic
+                key = fmt.normalize_key(json.loads(ch.metadata["key"]))
             except (ValueError, TypeError):
                 raise self._corrupt(f"channel {ch.topic}: malformed 'key' metadata") from None
+            self._check_topic(ch, key, fmt.IMAGE_PREFIX)
+            self._images[key] = ch.topic
         self._channels[ch.id] = ch
+
+    def _check_topic(self, ch: Channel, key: tuple[str, ...], prefix: str) -> None:
+        """A channel's ``key`` metadata and its topic name the same key."""
+        expected = fmt.key_to_topic(key, prefix)
+        if ch.topic != expected:
+            raise DemoSchemaError(
+                self.path,
+                f"channel {ch.id}: its metadata key {list(key)} belongs on topic {expected!r}, "
+                f"but its topic is {ch.topic!r} (the channel record was altered)",
+            )
+
+    def _v2_spec(self, ch: Channel) -> KeySpec:
+        """The declarations of a version-2 data channel (its codec is kept for decoding)."""
+        if self.version != 2:
+            raise DemoVersionError(
+                self.path,
+                f"channel {ch.id} ({ch.topic}) is a format_version 2 channel in a "
+                f"format_version {self.version} file",
+            )
+        try:
+            codec = codecs.ChannelCodec.from_channel(ch, self._schemas.get(ch.schema_id))
+        except (codecs.CodecSchemaError, ValueError) as err:
+            raise DemoSchemaError(self.path, str(err)) from None
+        self._codecs[ch.id] = codec
+        spec = KeySpec(codec.key, codec.dtype, codec.shape)
+        if codec.is_image:  # the data channel itself is the image (foxglove.RawImage)
+            self._images[codec.key] = ch.topic
+            if codec.layout == "CHW":
+                self.hwc.add(ch.id)
+        return spec
 
     def _tensor_spec(self, ch: Channel) -> KeySpec:
         where = f"channel {ch.id} ({ch.topic})"
@@ -326,9 +389,13 @@ class _FileReader:
             and int(np.prod(shape, dtype=np.float64)) < 2**40
         ):
             raise DemoSchemaError(self.path, f"{where}: malformed shape {meta['shape']!r}")
-        version = meta.get("format_version", str(fmt.FORMAT_VERSION))
-        if version not in {str(v) for v in range(1, fmt.FORMAT_VERSION + 1)}:
-            raise DemoVersionError(self.path, f"{where}: unknown format_version {version!r}")
+        version = meta.get("format_version", "1")
+        if version != "1" or self.version != 1:
+            raise DemoVersionError(
+                self.path,
+                f"{where}: a format_version {version} x-infogail-tensor channel in a "
+                f"format_version {self.version} file",
+            )
         schema = self._schemas.get(ch.schema_id)
         if schema is None:
             raise self._corrupt(f"{where}: its schema (id {ch.schema_id}) was never declared")
@@ -375,7 +442,7 @@ class _FileReader:
                     spec = tensor.get(record.channel_id)
                     if spec is not None:
                         if verify:  # "count" skips tensor chunks (when indexed): ignore them
-                            self._on_tensor(record.channel_id, spec, record.data)
+                            self._on_tensor(record.channel_id, spec, record)
                     elif record.channel_id == self._episode_channel:
                         done = self._on_event(record)
                         if done is not None:
@@ -407,19 +474,39 @@ class _FileReader:
         if self._by_key:
             self.check_requested_keys()
 
-    def _on_tensor(self, cid: int, spec: KeySpec, data: memoryview) -> None:
+    def _on_tensor(self, cid: int, spec: KeySpec, record: Message) -> None:
         current = self._current
         if current is None:
             raise self._corrupt(f"a message of key {spec.key} outside any episode")
-        if len(data) < 16:
-            raise self._corrupt(f"key {spec.key}: a {len(data)}-byte message")
-        episode, step = fmt.PAYLOAD_HEADER.unpack_from(data, 0)
-        if len(data) != 16 + spec.nbytes:
-            raise DemoSchemaError(
-                self.path,
-                f"key {spec.key}, episode {episode} step {step}: {len(data) - 16} bytes of data, "
-                f"but the declared {spec.dtype} {list(spec.shape)} takes {spec.nbytes}",
-            )
+        data = record.data
+        codec = self._codecs.get(cid)
+        if codec is None:  # version 1: (episode, step) header, then the raw tensor
+            if len(data) < 16:
+                raise self._corrupt(f"key {spec.key}: a {len(data)}-byte message")
+            episode, step = fmt.PAYLOAD_HEADER.unpack_from(data, 0)
+            if len(data) != 16 + spec.nbytes:
+                raise DemoSchemaError(
+                    self.path,
+                    f"key {spec.key}, episode {episode} step {step}: {len(data) - 16} bytes of "
+                    f"data, but the declared {spec.dtype} {list(spec.shape)} takes {spec.nbytes}",
+                )
+            value: memoryview | np.ndarray = data[16:]
+        else:
+            try:
+                value, episode, step = codec.decode(data)
+            except (codecs.CodecPayloadError, ValueError) as err:
+                raise self._corrupt(
+                    f"key {spec.key}, episode {current.index}, message {record.sequence}: {err}"
+                ) from None
+            if episode is None:  # an image: its place is the message's sequence and log time
+                episode, step = current.index, record.sequence
+                if cid in self.hwc:
+                    value = value.transpose(1, 2, 0)  # back to the rows' own (HWC) order
+            elif step != record.sequence:
+                raise self._corrupt(
+                    f"key {spec.key}, episode {episode}: step {step} in a message whose "
+                    f"sequence is {record.sequence}"
+                )
         if episode != current.index:
             raise self._corrupt(
                 f"key {spec.key}: a message of episode {episode} inside episode {current.index}"
@@ -430,9 +517,14 @@ class _FileReader:
                 f"key {spec.key}, episode {episode}: step {step} where step {seen} was expected "
                 "(a step is missing or out of place)"
             )
+        if self._timed and record.log_time != (current.tick + step) * self._step_ns:
+            raise self._corrupt(
+                f"key {spec.key}, episode {episode} step {step}: log time {record.log_time}, "
+                f"expected {(current.tick + step) * self._step_ns} (a step is misplaced)"
+            )
         current.counts[cid] = seen + 1
         if current.keep and self._gather and cid in self._collect:
-            current.payloads.setdefault(cid, []).append(data[16:])
+            current.payloads.setdefault(cid, []).append(value)
 
     def _on_event(self, record: Message) -> _Episode | None:
         """Handle a start/end/abort record; returns the episode an end record completes."""
@@ -443,16 +535,33 @@ class _FileReader:
             if current is not None:
                 raise self._corrupt(f"episode {index} starts before episode {current.index} ended")
             if index <= self._last:
-                raise self._corrupt(f"episode {index} comes after episode {self._last}")
+                raise self._corrupt(
+                    f"episode {index} comes after episode {self._last} (a repeated or misplaced "
+                    "episode)"
+                )
+            self._check_time(record, index, "start", self._tick)
+            if index > self._last + 1 and not self.strict:
+                missing = f"{self._last + 1}" + (f"..{index - 1}" if index > self._last + 2 else "")
+                warnings.warn(
+                    f"{self.path}: episode {index} follows episode {self._last}: episode(s) "
+                    f"{missing} are not in the file (discarded by the writer, or lost)",
+                    DemoIntegrityWarning,
+                    stacklevel=4,
+                )
             mode, name = event.get("mode"), event.get("mode_name")
             select = self._select
             keep = select is None or select(index, mode, name)
-            self._current = _Open(index, mode, name, keep)
+            self._current = _Open(index, mode, name, keep, self._tick)
             self._last = self.max_index = index
             return None
         if current is None or current.index != index:
             raise self._corrupt(f"an {kind} record for episode {index}, which is not open")
         if kind == "abort":
+            written = event.get("length", 0)
+            if not isinstance(written, int) or isinstance(written, bool) or written < 0:
+                raise self._corrupt(f"episode {index}: abort record length {written!r}")
+            self._check_time(record, index, "abort", self._tick + max(written - 1, 0))
+            self._tick += written
             self._current = None
             self.aborted += 1
             return None
@@ -461,6 +570,8 @@ class _FileReader:
         length = event.get("length")
         if not isinstance(length, int) or isinstance(length, bool) or length < 1:
             raise self._corrupt(f"episode {index}: end record length {length!r}")
+        self._check_time(record, index, "end", self._tick + length - 1)
+        self._tick += length
         if self._scope != "count":
             self._verify_lengths(current, length)
         self._sealed = True
@@ -473,6 +584,19 @@ class _FileReader:
         if not current.keep:
             return None
         return _Episode(index, current.mode, current.mode_name, length, current.payloads)
+
+    def _check_time(self, record: Message, index: int, kind: str, step: int) -> None:
+        """An episode record's log time is its global step times ``step_duration_ns`` (checked
+        in v2 files and files this project wrote): a different one means steps or episodes
+        before it are missing or repeated."""
+        if not self._timed or record.log_time == step * self._step_ns:
+            return
+        found = record.log_time / self._step_ns
+        raise self._corrupt(
+            f"the {kind} record of episode {index} is at global step {found:g}, where step "
+            f"{step} was expected: episodes or steps before it are missing or repeated "
+            f"(episodes read so far: {self.complete_episodes} complete, {self.aborted} aborted)"
+        )
 
     def truncation_message(self, current: _Open | None) -> str:
         if current is not None:
@@ -521,13 +645,57 @@ class _FileReader:
 
 
 # ---------------------------------------------------------------------- arrays
-def _to_tensor(path: str, spec: KeySpec, buf: bytearray | np.ndarray, n: int) -> torch.Tensor:
+def _hwc(shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The HWC shape of a CHW per-step shape."""
+    channels, height, width = shape
+    return height, width, channels
+
+
+def _fill(
+    spec: KeySpec,
+    flat: np.ndarray,
+    row: int,
+    payloads: list,
+    *,
+    src_hwc: bool = False,
+    dst_hwc: bool = False,
+) -> None:
+    """Copy an episode's step values into ``flat`` from step ``row`` on: v1 payloads are raw
+    bytes, v2 ones decoded arrays; ``src_hwc``/``dst_hwc``: a CHW key's values are (to be)
+    stored in HWC order, so that files of both layouts load together."""
+    size = spec.nbytes
+    if not size or not payloads:
+        return
+    if src_hwc == dst_hwc and not isinstance(payloads[0], np.ndarray):
+        pos = row * size
+        with memoryview(flat) as view:
+            for payload in payloads:
+                view[pos : pos + size] = payload
+                pos += size
+        return
+    typed = flat.view(spec.np_dtype).reshape(
+        flat.size // size, *(_hwc(spec.shape) if dst_hwc else spec.shape)
+    )
+    for i, value in enumerate(payloads, row):
+        if not isinstance(value, np.ndarray):  # v1 bytes, in the declared order
+            value = np.frombuffer(value, dtype=spec.np_dtype).reshape(spec.shape)
+        if src_hwc != dst_hwc:
+            value = value.transpose(2, 0, 1) if src_hwc else value.transpose(1, 2, 0)
+        typed[i] = value
+
+
+def _to_tensor(
+    path: str, spec: KeySpec, buf: bytearray | np.ndarray, n: int, *, hwc: bool = False
+) -> torch.Tensor:
     array = np.frombuffer(buf, dtype=spec.np_dtype)
     if not array.dtype.isnative:
         array = array.astype(array.dtype.newbyteorder("="))
     if spec.dtype == "bool" and array.size and array.view(np.uint8).max() > 1:
         raise DemoCorruptError(path, f"key {spec.key}: a bool byte that is neither 0 nor 1")
-    tensor = torch.from_numpy(array).reshape(n, *spec.shape)
+    if hwc:  # [N, C, H, W] with channels_last strides
+        tensor = torch.from_numpy(array).reshape(n, *_hwc(spec.shape)).permute(0, 3, 1, 2)
+    else:
+        tensor = torch.from_numpy(array).reshape(n, *spec.shape)
     if tensor.dtype != spec.torch_dtype:
         tensor = tensor.view(spec.torch_dtype)
     return tensor
@@ -540,10 +708,11 @@ def _assemble(
     n: int,
     episode_ids: torch.Tensor,
     steps: torch.Tensor,
+    hwc: list[bool] | None = None,
 ) -> TensorDict:
     td = TensorDict({}, batch_size=[n])
-    for spec, buf in zip(specs, buffers, strict=True):
-        td.set(spec.key, _to_tensor(path, spec, buf, n))
+    for i, (spec, buf) in enumerate(zip(specs, buffers, strict=True)):
+        td.set(spec.key, _to_tensor(path, spec, buf, n, hwc=bool(hwc and hwc[i])))
     td.set("episode", episode_ids)
     td.set("step", steps)
     return td
@@ -701,9 +870,12 @@ def iter_episodes(
     ):
         channels = reader.collected
         specs = [reader._tensor[c] for c in channels]
-        buffers = [bytearray().join(raw.payloads.get(c, ())) for c in channels]
-        raw.payloads.clear()
         n = raw.length
+        buffers = [np.empty(n * spec.nbytes, dtype=np.uint8) for spec in specs]
+        hwc = [c in reader.hwc for c in channels]
+        for spec, buf, c, h in zip(specs, buffers, channels, hwc, strict=True):
+            _fill(spec, buf, 0, raw.payloads.get(c, []), src_hwc=h, dst_hwc=h)
+        raw.payloads.clear()
         yield _assemble(
             reader.path,
             specs,
@@ -711,6 +883,7 @@ def iter_episodes(
             n,
             torch.full((n,), episode_id, dtype=torch.int64),
             torch.arange(n, dtype=torch.int64),
+            hwc,
         )
 
 
@@ -727,6 +900,11 @@ def load_demos(
     The arguments are those of :func:`iter_episodes`. Steps keep their file order; every step
     has ``"episode"`` (its episode id) and ``"step"`` (its index within the episode). Several
     files must store the same keys, dtypes and shapes.
+
+    A CHW image key of a version-2 file (stored as ``foxglove.RawImage`` rows, HWC) comes back
+    with its declared shape ``[N, C, H, W]`` as a channels_last view of the rows (copying them
+    without transposing is several times faster): not contiguous, so ``.reshape`` or
+    ``.contiguous()`` before ``.view``. The same holds for :func:`iter_episodes`.
 
     Example:
         >>> import tempfile, torch
@@ -754,7 +932,7 @@ def load_demos(
     specs: list[KeySpec] | None = None
     first_path = ""
     dest: list[np.ndarray] = []
-    views: list[memoryview] = []
+    dest_hwc: list[bool] = []  # layout of each key's buffer: that of the first file
     episode_ids = np.empty(total, dtype=np.int64)
     steps = np.empty(total, dtype=np.int64)
     filled = 0
@@ -766,18 +944,14 @@ def load_demos(
         if specs is None:
             specs, first_path = file_specs, reader.path
             dest = [np.empty(total * spec.nbytes, dtype=np.uint8) for spec in specs]
-            views = [memoryview(d) for d in dest]
+            dest_hwc = [c in reader.hwc for c in channels]
         elif file_specs != specs:
             raise DemoSchemaError(reader.path, _spec_difference(specs, file_specs, first_path))
         n = raw.length
         if filled + n > total:
             raise DemoCorruptError(reader.path, "more steps than counted: did the file change?")
-        for spec, view, c in zip(specs, views, channels, strict=True):
-            size = spec.nbytes
-            pos = filled * size
-            for payload in raw.payloads.get(c, ()):
-                view[pos : pos + size] = payload
-                pos += size
+        for spec, buf, c, h in zip(specs, dest, channels, dest_hwc, strict=True):
+            _fill(spec, buf, filled, raw.payloads.get(c, []), src_hwc=c in reader.hwc, dst_hwc=h)
         raw.payloads.clear()
         episode_ids[filled : filled + n] = episode_id
         steps[filled : filled + n] = np.arange(n)
@@ -787,8 +961,6 @@ def load_demos(
             first_path or str(files[0]),
             f"counted {total} steps but read {filled}: did a file change while loading?",
         )
-    for v in views:
-        v.release()
     if specs is None:  # nothing selected: an empty TensorDict with the stored keys
         specs = _empty_specs(files, keys)
         dest = [np.empty(0, dtype=np.uint8) for _ in specs]
@@ -799,6 +971,7 @@ def load_demos(
         total,
         torch.from_numpy(episode_ids),
         torch.from_numpy(steps),
+        dest_hwc,
     )
 
 
@@ -829,13 +1002,13 @@ def read_demo_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     Example:
         >>> import tempfile, torch
         >>> from tensordict import TensorDict
-        >>> from infogail_trl.data import DemoWriter, read_demo_metadata
+        >>> from infogail_trl.data import FORMAT_VERSION, DemoWriter, read_demo_metadata
         >>> path = tempfile.mkdtemp() + "/demo.mcap"
         >>> with DemoWriter(path, metadata={"env_id": "circles", "seed": 3}) as w:
         ...     _ = w.write_episode(TensorDict(action=torch.zeros(2, 2), batch_size=[2]))
         >>> meta = read_demo_metadata(path)
-        >>> meta["env_id"], meta["seed"], meta["format_version"]
-        ('circles', 3, 1)
+        >>> meta["env_id"], meta["seed"], meta["format_version"] == FORMAT_VERSION
+        ('circles', 3, True)
     """
     reader = _FileReader(path, scope="count", on_truncated="ignore")
     reader.close()
@@ -892,8 +1065,6 @@ def demo_info(
     for _ in reader.episodes():
         pass
     state = reader.scan_state
-    if verify and state.data_end and state.data_section_crc:
-        _verify_data_crc(reader.path, state.data_end_offset, state.data_section_crc)
     return DemoInfo(
         path=reader.path,
         file_size=state.size,
@@ -912,22 +1083,6 @@ def demo_info(
         lost_episodes=reader.lost,
         verified=verify,
     )
-
-
-def _verify_data_crc(path: str, end: int | None, expected: int) -> None:
-    crc = 0
-    with open(path, "rb") as f:
-        remaining = end or 0
-        while remaining:
-            block = f.read(min(remaining, 1 << 24))
-            if not block:
-                break
-            crc = zlib.crc32(block, crc)
-            remaining -= len(block)
-    if crc != expected:
-        raise DemoCorruptError(
-            path, f"data-section CRC mismatch: stored {expected:#010x}, computed {crc:#010x}"
-        )
 
 
 def count_demo_steps(

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from infogail_trl.data import format as fmt
 from infogail_trl.data._scan import tail_is_complete
 from infogail_trl.data.errors import DemoTruncatedError
 from infogail_trl.data.reader import read_demo_metadata
@@ -121,6 +122,7 @@ def record_demos(
     chunk_size: int = 1 << 20,
     atomic: bool = False,
     overwrite: bool = False,
+    format_version: int = fmt.FORMAT_VERSION,
     **config: Any,
 ) -> Path:
     """Run the ``env`` recorder and write its demonstrations to ``path``.
@@ -128,6 +130,7 @@ def record_demos(
     With ``atomic=False`` the file is written in place, episode by episode (a crash keeps the
     finished episodes); with ``atomic=True`` it is written to a temporary file in the same
     folder and renamed into place when complete, so ``path`` never holds a partial file.
+    ``format_version`` is the file layout (``DemoWriter``'s).
 
     Example:
         >>> import tempfile
@@ -147,7 +150,12 @@ def record_demos(
     metadata["recorder"] = {"env": recorder.env_id, "config": config}
     if not atomic:
         with DemoWriter(
-            path, metadata=metadata, compression=compression, chunk_size=chunk_size, overwrite=True
+            path,
+            metadata=metadata,
+            compression=compression,
+            chunk_size=chunk_size,
+            overwrite=True,
+            format_version=format_version,
         ) as writer:
             recorder.record(writer, **config)
         return path
@@ -162,6 +170,7 @@ def record_demos(
             chunk_size=chunk_size,
             overwrite=True,
             fsync=False,
+            format_version=format_version,
         ) as writer:
             recorder.record(writer, **config)
         with open(tmp, "rb") as f:

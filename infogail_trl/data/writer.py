@@ -10,7 +10,6 @@ from __future__ import annotations
 import base64
 import json
 import os
-import sys
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -22,9 +21,10 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from tensordict import TensorDictBase
 
 import infogail_trl
+from infogail_trl.data import codecs
 from infogail_trl.data import format as fmt
 
-__all__ = ["DemoWriter", "Compression"]
+__all__ = ["DemoWriter", "Compression", "infer_image_layout"]
 
 Compression = Literal["auto", "zstd", "lz4", "none"]
 ImageLayout = Literal["CHW", "HWC", "HW"]
@@ -54,10 +54,16 @@ class _Channel:
     channel_id: int
     image_channel_id: int | None = None
     image_layout: str | None = None
+    encoder: codecs.TensorEncoder | codecs.ImageEncoder | None = None  # version 2
 
 
-def _infer_layout(shape: tuple[int, ...]) -> str | None:
-    """Image layout of a per-step uint8 shape, or None when it is not an image."""
+def infer_image_layout(shape: tuple[int, ...]) -> str | None:
+    """Image layout of a per-step uint8 shape, or None when it is not an image.
+
+    Example:
+        >>> [infer_image_layout(s) for s in [(3, 110, 200), (64, 64, 3), (64, 64), (7,)]]
+        ['CHW', 'HWC', 'HW', None]
+    """
     if len(shape) == 2 and min(shape) > 0:
         return "HW"
     if len(shape) == 3 and min(shape) > 0:
@@ -70,13 +76,7 @@ def _infer_layout(shape: tuple[int, ...]) -> str | None:
 
 def _as_bytes(tensor: torch.Tensor) -> memoryview:
     """The little-endian C-order bytes of a tensor, as a flat uint8 view (no copy if possible)."""
-    t = tensor.detach().to("cpu").resolve_conj().resolve_neg().contiguous()
-    if t.dtype == torch.bfloat16:
-        t = t.view(torch.uint16)
-    a = t.numpy()
-    if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and sys.byteorder == "big"):
-        a = a.astype(a.dtype.newbyteorder("<"))
-    return memoryview(np.ascontiguousarray(a).reshape(-1).view(np.uint8))
+    return memoryview(codecs.tensor_to_numpy(tensor).reshape(-1).view(np.uint8))
 
 
 class DemoWriter:
@@ -84,9 +84,13 @@ class DemoWriter:
 
     Every TensorDict leaf becomes a channel ``/infogail/data/<key path>`` whose dtype and shape
     are declared by the first episode; every later episode must have the same keys, dtypes and
-    shapes. Image keys (uint8 ``[3, H, W]``, ``[H, W, 3]``, ``[H, W]`` or one-channel variants)
-    are also written as ``foxglove.RawImage`` on ``/infogail/image/<key path>`` so Foxglove
-    shows them. Each finished episode is flushed to the OS (and to disk with ``fsync=True``).
+    shapes. In format version 2 (``docs/demo_format.md``) every channel is protobuf with its
+    schema in the file: tensors as ``infogail.Tensor`` (plottable numbers), image keys (uint8
+    ``[3, H, W]``, ``[H, W, 3]``, ``[H, W]`` or one-channel variants) as ``foxglove.RawImage``,
+    the only copy of the frames. Version 1 (``format_version=1``) writes tensors in the
+    ``x-infogail-tensor`` encoding and images a second time as JSON on
+    ``/infogail/image/<key path>``. Each finished episode is flushed to the OS (and to disk with
+    ``fsync=True``).
 
     Args:
         path: the ``.mcap`` file to create (written in place; see ``overwrite``).
@@ -101,13 +105,15 @@ class DemoWriter:
             are written then); the others at once. See ``docs/demo_format.md``, section 6.
         chunk_size: a chunk is closed once it holds more than this many bytes (and always at
             episode boundaries).
-        image_keys: keys written as Foxglove images too: ``None`` picks every uint8 leaf named
+        image_keys: keys written as Foxglove images: ``None`` picks every uint8 leaf named
             ``"pixels"`` with an image shape; a sequence of keys (layout inferred) or a mapping
             key -> ``"CHW"``/``"HWC"``/``"HW"``; ``()`` writes none.
         step_duration_ns: log time between two steps (a step's log time is its global step
             index times this), so Foxglove plays the file at ``1e9 / step_duration_ns`` Hz.
         fsync: also ``os.fsync`` the file at each episode end (survives a power cut).
         overwrite: replace an existing file instead of raising ``FileExistsError``.
+        format_version: the layout to write: ``2`` (protobuf channels) or ``1`` (the previous
+            layout, still read); default ``format.FORMAT_VERSION``.
 
     Example:
         >>> import tempfile, torch
@@ -141,7 +147,14 @@ class DemoWriter:
         step_duration_ns: int = 100_000_000,
         fsync: bool = False,
         overwrite: bool = False,
+        format_version: int = fmt.FORMAT_VERSION,
     ) -> None:
+        if format_version not in fmt.READABLE_VERSIONS or isinstance(format_version, bool):
+            raise ValueError(
+                f"DemoWriter: format_version must be one of {fmt.READABLE_VERSIONS}, "
+                f"got {format_version!r}"
+            )
+        self.format_version = int(format_version)
         if compression != "auto" and compression not in _COMPRESSION:
             raise ValueError(
                 "DemoWriter: compression must be 'auto', "
@@ -155,7 +168,7 @@ class DemoWriter:
             )
         self._metadata = self._check_metadata(dict(metadata or {}))
         self._metadata.update(
-            format_version=fmt.FORMAT_VERSION,
+            format_version=self.format_version,
             project="infogail-trl",
             project_version=infogail_trl.__version__,
             step_duration_ns=step_duration_ns,
@@ -185,6 +198,7 @@ class DemoWriter:
         self._mode_from_data = False
         self._open_steps = 0
         self._images: list[tuple[int, int, bytes]] = []
+        self._v2_schemas: dict[str, int] = {}  # schema name -> id (format version 2)
         self._image_bytes = 0
         self._committed = 0
         self.steps_written = 0
@@ -207,7 +221,7 @@ class DemoWriter:
             fmt.EPISODE_SCHEMA_NAME, "jsonschema", json.dumps(fmt.EPISODE_SCHEMA).encode()
         )
         self._episode_channel = self._mcap.register_channel(
-            fmt.EPISODE_TOPIC, "json", schema_id, {"format_version": str(fmt.FORMAT_VERSION)}
+            fmt.EPISODE_TOPIC, "json", schema_id, {"format_version": str(self.format_version)}
         )
         self._sync()
 
@@ -246,7 +260,7 @@ class DemoWriter:
         if mode is None:
             mode = self._mode_of(td, per_step=False)
         self._validate_leaves(leaves, batch_dims=1)
-        data = [(ch, _as_bytes(leaves[ch.key])) for ch in self._channels]  # type: ignore[union-attr]
+        data = self._wire(leaves)
         self._begin(mode, mode_from_data=False)
         self._write_steps(data, length, leaves)
         return self._end()
@@ -293,8 +307,8 @@ class DemoWriter:
                     f"(was {self._open_mode}, now {mode}); begin_episode(mode=...) to label an "
                     "episode explicitly"
                 )
-        data = [(ch, _as_bytes(leaves[ch.key])) for ch in self._channels]  # type: ignore[union-attr]
-        self._write_steps(data, 1, {k: v.unsqueeze(0) for k, v in leaves.items()})
+        leaves = {k: v.unsqueeze(0) for k, v in leaves.items()}
+        self._write_steps(self._wire(leaves), 1, leaves)
 
     def end_episode(self) -> int:
         """Commit the episode in progress (flushed to the OS); returns its index."""
@@ -483,11 +497,11 @@ class DemoWriter:
             layout: str | None = None
             if request is None:
                 if key[-1] == "pixels" and value.dtype == torch.uint8:
-                    layout = _infer_layout(shape)
+                    layout = infer_image_layout(shape)
             elif key in request:
                 if value.dtype != torch.uint8:
                     raise ValueError(f"DemoWriter: image key {key} must be uint8, got {dtype}")
-                layout = request[key] or _infer_layout(shape)
+                layout = request[key] or infer_image_layout(shape)
                 expected_dims = 2 if layout == "HW" else 3
                 if layout is None or len(shape) != expected_dims:
                     raise ValueError(
@@ -505,6 +519,9 @@ class DemoWriter:
         if self._mcap is None:  # "auto": lz4 for image-sized uint8 data, zstd otherwise
             uint8_bytes = sum(nb for _k, dt, _s, nb, _l in plan if dt == "uint8")
             self._start("lz4" if uint8_bytes >= _AUTO_LZ4_BYTES else "zstd")
+        if self.format_version >= 2:
+            self._channels = [self._register_v2(*entry) for entry in plan]
+            return
         image_schema: int | None = None
         channels: list[_Channel] = []
         for key, dtype, shape, nbytes, layout in plan:
@@ -519,7 +536,7 @@ class DemoWriter:
                     "key": json.dumps(list(key)),
                     "dtype": dtype,
                     "shape": json.dumps(list(shape)),
-                    "format_version": str(fmt.FORMAT_VERSION),
+                    "format_version": str(self.format_version),
                 },
             )
             ch = _Channel(key, dtype, shape, nbytes, channel_id)
@@ -543,6 +560,47 @@ class DemoWriter:
                 ch.image_layout = layout
             channels.append(ch)
         self._channels = channels
+
+    def _register_v2(
+        self,
+        key: tuple[str, ...],
+        dtype: str,
+        shape: tuple[int, ...],
+        nbytes: int,
+        layout: str | None,
+    ) -> _Channel:
+        """Register a version-2 channel (its schema record once per kind) with its encoder."""
+        name = codecs.TENSOR_SCHEMA_NAME if layout is None else codecs.IMAGE_SCHEMA_NAME
+        schemas = self._v2_schemas
+        if name not in schemas:
+            data = codecs.tensor_schema_data() if layout is None else codecs.image_schema_data()
+            schemas[name] = self._mcap.register_schema(name, codecs.PROTOBUF, data)
+        metadata = {
+            "key": json.dumps(list(key)),
+            "dtype": dtype,
+            "shape": json.dumps(list(shape)),
+            "format_version": str(self.format_version),
+        }
+        if layout is None:
+            encoder: codecs.TensorEncoder | codecs.ImageEncoder = codecs.TensorEncoder(dtype, shape)
+        else:
+            metadata["layout"] = layout
+            encoder = codecs.ImageEncoder("/".join(key), shape, layout)
+        channel_id = self._mcap.register_channel(
+            fmt.key_to_topic(key), codecs.PROTOBUF, schemas[name], metadata
+        )
+        return _Channel(key, dtype, shape, nbytes, channel_id, None, layout, encoder)
+
+    def _wire(self, leaves: dict[tuple[str, ...], torch.Tensor]) -> list[tuple[_Channel, Any]]:
+        """Per channel, the flat bytes of steps ``[T, ...]``: raw (v1) or message values (v2)."""
+        out = []
+        for ch in self._channels:  # type: ignore[union-attr]
+            if ch.encoder is None:
+                out.append((ch, _as_bytes(leaves[ch.key])))
+            else:
+                rows = ch.encoder.wire_values(codecs.tensor_to_numpy(leaves[ch.key]))
+                out.append((ch, memoryview(rows.reshape(-1))))
+        return out
 
     def _event(self, record: dict[str, Any], tick: int) -> None:
         data = json.dumps(record, sort_keys=True, separators=(",", ":")).encode()
@@ -580,13 +638,23 @@ class DemoWriter:
         episode = self._open
         header = fmt.PAYLOAD_HEADER.pack
         add = self._mcap.add_message
+        version2 = self.format_version >= 2
         for t in range(length):
             step = self._open_steps + t
             log_time = (self._tick + t) * self._step_ns
-            prefix = header(episode, step)
+            prefix = b"" if version2 else header(episode, step)
             for ch, raw in data:
-                n = ch.nbytes
-                add(ch.channel_id, log_time, prefix + raw[t * n : (t + 1) * n], log_time, step)
+                if version2:
+                    n = ch.encoder.nbytes  # type: ignore[union-attr]
+                    row = raw[t * n : (t + 1) * n]
+                    if ch.image_layout is None:
+                        message = ch.encoder.message(episode, step, row)  # type: ignore[union-attr]
+                    else:
+                        message = ch.encoder.message(log_time, row)  # type: ignore[union-attr]
+                else:
+                    n = ch.nbytes
+                    message = prefix + raw[t * n : (t + 1) * n]
+                add(ch.channel_id, log_time, message, log_time, step)
         for ch in self._channels:  # type: ignore[union-attr]
             if ch.image_channel_id is not None:
                 self._buffer_images(ch, leaves[ch.key], length)

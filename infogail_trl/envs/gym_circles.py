@@ -1,4 +1,4 @@
-"""``gymnasium.make("infogail_trl/Circles-v0")``: the circles task for users outside TorchRL."""
+"""``gymnasium.make("infogail_trl/Circles-v0")`` (and the driving ids) for users outside TorchRL."""
 
 from __future__ import annotations
 
@@ -10,9 +10,17 @@ import torch
 
 from infogail_trl.envs.circles import HISTORY, CirclesEnv
 
-__all__ = ["CirclesGymEnv", "register_envs", "GYM_ID"]
+__all__ = ["CirclesGymEnv", "register_envs", "GYM_ID", "DRIVING_GYM_IDS"]
 
 GYM_ID = "infogail_trl/Circles-v0"
+#: The driving scenarios' gymnasium ids (``infogail_trl.envs.driving.GYM_IDS``, kept here so
+#: that registering them does not import highway-env).
+DRIVING_GYM_IDS = {
+    "pass": "infogail_trl/Pass-v0",
+    "turn": "infogail_trl/Turn-v0",
+    "traffic": "infogail_trl/Traffic-v0",
+}
+_CLASSES = {"pass": "PassEnv", "turn": "TurnEnv", "traffic": "TrafficEnv"}
 
 
 class CirclesGymEnv(gym.Env):
@@ -60,6 +68,13 @@ class CirclesGymEnv(gym.Env):
 
 
 def register_envs() -> None:
-    """Register ``infogail_trl/Circles-v0`` with gymnasium (idempotent)."""
+    """Register ``infogail_trl/Circles-v0`` and the driving scenarios (idempotent).
+
+    The driving ids (``infogail_trl/Pass-v0``, ``Turn-v0``, ``Traffic-v0``) point at
+    :mod:`infogail_trl.envs.driving` by string, so highway-env is imported only when one is made.
+    """
     if GYM_ID not in gym.registry:
         gym.register(id=GYM_ID, entry_point=CirclesGymEnv, disable_env_checker=False)
+    for name, env_id in DRIVING_GYM_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=f"infogail_trl.envs.driving:{_CLASSES[name]}")

@@ -10,6 +10,7 @@ import torch
 from infogail_trl.cli import demos as demos_cli
 from infogail_trl.cli import record as record_cli
 from infogail_trl.data import (
+    FORMAT_VERSION,
     DemoTruncatedError,
     ensure_circles_demos,
     load_demos,
@@ -52,7 +53,7 @@ def test_demos_info_prints_a_correct_summary(tmp_path, capsys):
     lines = text.splitlines()
     assert lines[0] == f"file: {out}"
     assert lines[1] == "status: complete"
-    assert "format_version: 1" in lines[2] and "compression: zstd" in lines[2]
+    assert f"format_version: {FORMAT_VERSION}" in lines[2] and "compression: zstd" in lines[2]
     assert lines[3] == "episodes: 6   steps: 48 (length min 8, mean 8.0, max 8)"
     assert lines[4:8] == [
         "modes:",

@@ -15,7 +15,7 @@ import pytest
 import torch
 from mcap.records import Channel, DataEnd, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import Writer
+from mcap.writer import CompressionType, Writer
 from tensordict import TensorDict
 
 from infogail_trl.data import (
@@ -33,7 +33,7 @@ from infogail_trl.data import (
     read_demo_metadata,
 )
 from infogail_trl.data import _scan as scan_module
-from infogail_trl.data.format import PAYLOAD_HEADER, metadata_checksum
+from infogail_trl.data.format import PAYLOAD_HEADER, READABLE_VERSIONS, metadata_checksum
 
 
 def _episode(length: int, value: int) -> TensorDict:
@@ -63,13 +63,25 @@ def _same(a: TensorDict, b: TensorDict) -> bool:
     return all(torch.equal(a.get(k), v) for k, v in b.items(include_nested=True, leaves_only=True))
 
 
-def _rewrite(src, dst, *, metadata=None, channel=None, message=None) -> None:
-    """Copy an MCAP file record by record, letting callbacks change (or drop) records."""
+def _rewrite(
+    src, dst, *, metadata=None, channel=None, message=None, schema=None, topic=None, chunk_crcs=True
+) -> None:
+    """Copy an MCAP file record by record, letting callbacks change (or drop) records.
+
+    The copy is uncompressed, with valid CRCs (none on chunks with ``chunk_crcs=False``):
+    what another program that rewrote the file would make.
+    """
     with open(src, "rb") as f:
         records = list(StreamReader(f).records)
     channels: dict[int, Channel] = {}
     with open(dst, "wb") as out:
-        w = Writer(out, chunk_size=1 << 20)
+        w = Writer(
+            out,
+            chunk_size=1 << 20,
+            compression=CompressionType.NONE,
+            enable_crcs=chunk_crcs,
+            enable_data_crcs=True,
+        )
         w.start()
         for r in records:
             if isinstance(r, DataEnd):  # the summary repeats schemas and channels
@@ -78,11 +90,13 @@ def _rewrite(src, dst, *, metadata=None, channel=None, message=None) -> None:
                 entries = metadata(dict(r.metadata)) if metadata else r.metadata
                 w.add_metadata(r.name, entries)
             elif isinstance(r, Schema):
-                w.register_schema(r.name, r.encoding, r.data)
+                fields = (r.name, r.encoding, r.data)
+                w.register_schema(*(schema(*fields) if schema else fields))
             elif isinstance(r, Channel):
                 meta = channel(r.topic, dict(r.metadata)) if channel else r.metadata
                 channels[r.id] = r
-                w.register_channel(r.topic, r.message_encoding, r.schema_id, meta)
+                name = topic(r.topic) if topic else r.topic
+                w.register_channel(name, r.message_encoding, r.schema_id, meta)
             elif isinstance(r, Message):
                 data = message(channels[r.channel_id].topic, r.data) if message else r.data
                 if data is not None:
@@ -94,7 +108,7 @@ def _rewrite(src, dst, *, metadata=None, channel=None, message=None) -> None:
 def good(tmp_path):
     path = tmp_path / "good.mcap"
     episodes = [_episode(5, i) for i in range(4)]
-    _write(path, episodes, compression="none", chunk_size=512)
+    _write(path, episodes, compression="none", chunk_size=512, format_version=1)  # v1 payloads
     return path, episodes
 
 
@@ -211,16 +225,29 @@ def test_unknown_or_missing_format_version(good, tmp_path):
     path, _ = good
     bad = tmp_path / "future.mcap"
 
+    newest = max(READABLE_VERSIONS)
+
     def future(entries):
-        entries["format_version"] = "2"
+        entries["format_version"] = str(newest + 1)
         entries["crc32"] = metadata_checksum(entries)
         return entries
 
     _rewrite(path, bad, metadata=future)
-    with pytest.raises(DemoVersionError, match=r"future\.mcap: format_version 2 is newer"):
+    with pytest.raises(
+        DemoVersionError, match=rf"future\.mcap: format_version {newest + 1} is newer"
+    ):
         load_demos(bad)
     with pytest.raises(DemoVersionError):
         read_demo_metadata(bad)
+
+    def mislabelled(entries):  # a version-1 file claiming version 2: its channels disagree
+        entries["format_version"] = "2"
+        entries["crc32"] = metadata_checksum(entries)
+        return entries
+
+    _rewrite(path, bad, metadata=mislabelled)
+    with pytest.raises(DemoVersionError, match="format_version 1 x-infogail-tensor channel in a"):
+        load_demos(bad)
 
     def none(entries):
         del entries["format_version"]

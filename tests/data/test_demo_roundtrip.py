@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import torch
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader
 from tensordict import TensorDict
 
 from infogail_trl.data import (
@@ -38,7 +40,14 @@ def _random(dtype: torch.dtype, shape: tuple[int, ...], g: torch.Generator) -> t
     if dtype.is_floating_point:
         x = torch.randn(shape, generator=g, dtype=torch.float64) * 1e3
         x.view(-1)[:3] = torch.tensor([float("inf"), float("-inf"), -0.0])[: x.numel()]
-        return x.to(dtype)
+        x = x.to(dtype)
+        if x.numel() > 3:  # a signalling NaN with a payload: its bits must survive too
+            bits = {2: 0x7C01, 4: 0x7F800001, 8: 0x7FF0000000000001}[x.element_size()]
+            if dtype == torch.bfloat16:
+                bits = 0x7F81
+            ints = {2: torch.int16, 4: torch.int32, 8: torch.int64}[x.element_size()]
+            x.view(-1).view(ints)[3] = bits
+        return x
     info = torch.iinfo(dtype)
     lo, hi = max(info.min, -(2**62)), min(info.max, 2**62)
     x = torch.randint(lo, hi, shape, generator=g, dtype=torch.int64)
@@ -65,11 +74,13 @@ def _assert_same(loaded: TensorDict, original: TensorDict) -> None:
     for key, value in original.items(include_nested=True, leaves_only=True):
         got = loaded.get(key)
         assert got.dtype == value.dtype and got.shape == value.shape, key
-        assert torch.equal(got.view(-1).view(torch.uint8), value.reshape(-1).view(torch.uint8)), key
+        got_bytes = got.reshape(-1).view(torch.uint8)
+        assert torch.equal(got_bytes, value.reshape(-1).view(torch.uint8)), key
 
 
+@pytest.mark.parametrize("version", [1, 2])
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
-def test_every_dtype_round_trips_bit_exact(tmp_path, compression):
+def test_every_dtype_round_trips_bit_exact(tmp_path, compression, version):
     g = torch.Generator().manual_seed(0)
     episodes = []
     for length in (3, 1, 5):
@@ -80,7 +91,7 @@ def test_every_dtype_round_trips_bit_exact(tmp_path, compression):
         td.set("empty", torch.zeros(length, 0))
         episodes.append(td)
     path = tmp_path / "dtypes.mcap"
-    with DemoWriter(path, compression=compression, chunk_size=256) as w:
+    with DemoWriter(path, compression=compression, chunk_size=256, format_version=version) as w:
         for td in episodes:
             w.write_episode(td)
     loaded = list(iter_episodes(path))
@@ -108,9 +119,10 @@ def test_write_episode_and_add_step_give_the_same_data(tmp_path):
     assert [m for (m, _name) in demo_info(path).modes] == [0, 1]
 
 
-def test_file_passes_the_mcap_library_reader_with_crc_validation(tmp_path):
+@pytest.mark.parametrize("version", [1, 2])
+def test_file_passes_the_mcap_library_reader_with_crc_validation(tmp_path, version):
     path = tmp_path / "valid.mcap"
-    with DemoWriter(path, compression="zstd", chunk_size=512) as w:
+    with DemoWriter(path, compression="zstd", chunk_size=512, format_version=version) as w:
         for i in range(3):
             w.write_episode(_episode(6, seed=i))
     with open(path, "rb") as f:
@@ -121,9 +133,15 @@ def test_file_passes_the_mcap_library_reader_with_crc_validation(tmp_path):
     assert summary is not None and summary.statistics.message_count == len(messages)
     topics = {channel.topic for _, channel, _ in messages}
     assert "/infogail/episode" in topics and "/infogail/data/next/deep/latent" in topics
-    assert "/infogail/image/pixels" in topics
+    assert ("/infogail/image/pixels" in topics) == (version == 1)  # v2: frames stored once
     assert [m.name for m in metadata] == ["infogail.demo"]
-    assert json.loads(metadata[0].metadata["format_version"]) == FORMAT_VERSION
+    assert json.loads(metadata[0].metadata["format_version"]) == version
+    data_channels = {c.id: c for _, c, _ in messages if c.topic.startswith("/infogail/data/")}
+    assert {c.metadata["format_version"] for c in data_channels.values()} == {str(version)}
+    with open(path, "rb") as f:  # every chunk carries its CRC (a zero CRC would be damage)
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) == len(summary.chunk_indexes) > 3
+    assert all(chunk.uncompressed_crc != 0 for chunk in chunks)
     with open(path, "rb") as f:  # the non-seeking reader also checks the data-section CRC
         assert len(list(NonSeekingReader(f, validate_crcs=True).iter_messages())) == len(messages)
     # a step's log time is its global step index times step_duration_ns (default 0.1 s)
@@ -131,13 +149,14 @@ def test_file_passes_the_mcap_library_reader_with_crc_validation(tmp_path):
     assert [m.log_time for m in pixels] == [i * 100_000_000 for i in range(18)]
 
 
-def test_foxglove_raw_image_messages_hold_the_frames(tmp_path):
+def test_version1_foxglove_json_images_hold_the_frames(tmp_path):
+    # version 2 stores frames as protobuf foxglove.RawImage: tests/data/test_demo_v2.py
     td = _episode(3, seed=5)
     hwc = TensorDict(cam=td["pixels"].permute(0, 2, 3, 1).contiguous(), batch_size=[3])
     path = tmp_path / "img.mcap"
-    with DemoWriter(path) as w:
+    with DemoWriter(path, format_version=1) as w:
         w.write_episode(td)
-    with DemoWriter(tmp_path / "hwc.mcap", image_keys={"cam": "HWC"}) as w:
+    with DemoWriter(tmp_path / "hwc.mcap", image_keys={"cam": "HWC"}, format_version=1) as w:
         w.write_episode(hwc)
     for file, topic in (
         (path, "/infogail/image/pixels"),
@@ -157,7 +176,7 @@ def test_foxglove_raw_image_messages_hold_the_frames(tmp_path):
             assert np.array_equal(frame, hwc["cam"][t].numpy())
             assert msg["timestamp"] == {"sec": 0, "nsec": t * 100_000_000}
     assert demo_info(path).image_keys == {("pixels",): "/infogail/image/pixels"}
-    with DemoWriter(tmp_path / "none.mcap", image_keys=()) as w:
+    with DemoWriter(tmp_path / "none.mcap", image_keys=(), format_version=1) as w:
         w.write_episode(td)
     assert demo_info(tmp_path / "none.mcap").image_keys == {}
 

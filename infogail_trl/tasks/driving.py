@@ -1,0 +1,556 @@
+"""The driving tasks (paper, sections 4.2-4.5) on highway-env: pass, turn, traffic.
+
+A task is this module plus ``configs/env/<scenario>.yaml`` (``task:
+infogail_trl.tasks.driving:PassTask``, ``TurnTask``, ``TrafficTask``). Its env is
+:func:`make_driving_env`: torchrl's ``GymEnv`` of the scenario's gymnasium id
+(:mod:`infogail_trl.envs.driving`) with :func:`driving_transforms`: the frame ``pixels`` to
+``uint8 [3, H, W]`` and the critic/posterior's ``pixels_small`` (``uint8 [3, 50, 50]``) made from
+the same frame by torchrl's ``Resize``. Keys: ``pixels``, ``pixels_small``, ``aux`` (speed, the two
+previous actions, crash flag), ``ego`` (evaluation only), ``action`` ``[acc, steer]``.
+
+Episodes end early on a crash or off the road (:attr:`DrivingTask.can_terminate`): train with
+``trainer.termination=survival_offset`` and ``trainer.critic_reward_offset > 0``, so that every
+step alive is paid and ending early never is.
+
+The expert demonstrations are recorded through the registered ``infogail-record`` recorders
+``pass``, ``turn`` and ``traffic`` (:func:`record_driving_demos`): failed demonstrations (crash,
+off-road, wrong side or lane) are dropped and retried with the next seed.
+
+Example:
+    >>> from infogail_trl.tasks.driving import make_driving_env
+    >>> env = make_driving_env("pass", config={"observation": {"width": 64, "height": 32}})
+    >>> td = env.rollout(3)
+    >>> td["pixels"].shape, td["pixels_small"].shape, td["aux"].shape
+    (torch.Size([3, 3, 32, 64]), torch.Size([3, 3, 50, 50]), torch.Size([3, 6]))
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from functools import partial
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import (
+    Compose,
+    EnvBase,
+    PermuteTransform,
+    Resize,
+    SerialEnv,
+    Transform,
+    TransformedEnv,
+)
+from torchrl.envs.libs.gym import GymEnv
+
+from infogail_trl.data import DemoWriter, Recorder, RecorderOption, register_recorder
+from infogail_trl.envs.driving import AUX_DIM, EGO_FIELDS, GYM_IDS, register_driving_envs
+from infogail_trl.evaluation.matching import code_mode_metrics
+from infogail_trl.experts.driving import (
+    episode_seeds,
+    make_driving_expert,
+    pass_side,
+    turn_lane,
+)
+from infogail_trl.tasks.base import Task, TaskInputs
+from infogail_trl.transforms.latent_code import LatentCode
+
+__all__ = [
+    "DrivingTask",
+    "PassTask",
+    "TrafficTask",
+    "TurnTask",
+    "driving_transforms",
+    "ensure_driving_demos",
+    "make_driving_env",
+    "record_driving_demos",
+]
+
+#: Steps per second of every scenario (policy and simulation frequency).
+FREQUENCY = 10
+_STORED_KEYS = ("pixels", "pixels_small", "aux", "ego", "action")
+
+
+def driving_transforms(*, small_size: int = 50) -> Compose:
+    """``pixels`` ``[H, W, 3]`` -> ``[3, H, W]``, and ``pixels_small`` ``[3, s, s]`` from it.
+
+    Example:
+        >>> driving_transforms(small_size=50)[1].out_keys
+        ['pixels_small']
+    """
+    return Compose(*_transform_list(small_size))
+
+
+def _transform_list(small_size: int) -> list[Transform]:
+    if int(small_size) < 1:
+        raise ValueError(f"driving_transforms: small_size must be >= 1, got {small_size}")
+    return [
+        PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
+        Resize(int(small_size), int(small_size), in_keys=["pixels"], out_keys=["pixels_small"]),
+    ]
+
+
+def _gym_env(gym_id: str, config: Mapping[str, Any], device: Any = None) -> GymEnv:
+    """One scenario as torchrl's ``GymEnv`` (module level: picklable for ``ParallelEnv``)."""
+    register_driving_envs()
+    return GymEnv(gym_id, config=dict(config), device=device)
+
+
+def make_driving_env(
+    scenario: str,
+    *,
+    config: Mapping[str, Any] | None = None,
+    seed: int | None = None,
+    small_size: int = 50,
+    batch_size: int | None = None,
+    device: torch.device | str | None = None,
+) -> TransformedEnv:
+    """A driving scenario as a torchrl env: ``GymEnv`` (``SerialEnv`` of ``batch_size``) +
+    :func:`driving_transforms`.
+
+    Args:
+        scenario: ``"pass"``, ``"turn"`` or ``"traffic"``.
+        config: the highway-env config overrides (``gym.make(id, config=...)``).
+        seed: seeds the env (``set_seed``); ``None``: unseeded.
+        small_size: side of ``pixels_small``.
+        batch_size: ``None``: one unbatched ``GymEnv``; ``n``: a ``SerialEnv`` of ``n``.
+        device: where the env's tensors are.
+    """
+    if scenario not in GYM_IDS:
+        raise ValueError(
+            f"make_driving_env: unknown scenario {scenario!r}; known: {sorted(GYM_IDS)}"
+        )
+    make = partial(_gym_env, GYM_IDS[scenario], dict(config or {}))
+    if batch_size is None:
+        base: EnvBase = make(device)
+    else:
+        if int(batch_size) < 1:
+            raise ValueError(f"make_driving_env: batch_size must be >= 1, got {batch_size}")
+        base = SerialEnv(int(batch_size), make, device=device)
+    if seed is not None:
+        base.set_seed(int(seed))
+    return TransformedEnv(base, driving_transforms(small_size=small_size))
+
+
+class DrivingTask(Task):
+    """A highway-env driving scenario: pixels + aux observations, a scripted expert.
+
+    Config (``configs/env/<scenario>.yaml``): ``n_envs``, ``horizon`` (steps at 10 Hz; sets the
+    scenario's ``duration``), ``frame`` (``width``, ``height`` of ``pixels``), ``small_size``
+    (side of ``pixels_small``, 50), ``scenario`` (highway-env config overrides), ``expert``
+    (the expert's parameter ranges, ``{name: [low, high]}``), ``demos`` (``path``,
+    ``episodes_per_mode``, ``seed``).
+    """
+
+    scenario: ClassVar[str] = ""
+    mode_names: ClassVar[tuple[str, ...]] = ()
+    can_terminate: ClassVar[bool] = True
+    summary_metrics: ClassVar[tuple[str, ...]] = ("crash_rate", "mean_distance")
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """``(3, H, W)`` of ``pixels``."""
+        frame = self.config.get("frame") or {}
+        return (3, int(frame.get("height", 110)), int(frame.get("width", 200)))
+
+    @property
+    def small_size(self) -> int:
+        return int(self.config.get("small_size", 50))
+
+    def gym_config(self) -> dict[str, Any]:
+        """The highway-env config of this task's env: ``scenario`` + frame size + duration."""
+        config = dict(self.config.get("scenario") or {})
+        _, height, width = self.frame_shape
+        config["observation"] = {
+            **dict(config.get("observation") or {}),
+            "width": width,
+            "height": height,
+        }
+        config["duration"] = self.horizon / FREQUENCY
+        return config
+
+    @property
+    def inputs(self) -> TaskInputs:
+        return TaskInputs(
+            action_dim=2,
+            observation_shape=self.frame_shape,
+            observation_key="pixels",
+            aux_dim=AUX_DIM,
+            aux_key="aux",
+            critic_observation_key="pixels_small",
+            critic_observation_shape=(3, self.small_size, self.small_size),
+        )
+
+    def make_base_env(
+        self, *, batch_size: int, seed: int, device: torch.device | str | None = None
+    ) -> EnvBase:
+        """``SerialEnv`` of ``batch_size`` ``GymEnv``s (raw ``[H, W, 3]`` frames), seeded."""
+        make = partial(_gym_env, GYM_IDS[self.scenario], self.gym_config())
+        env = SerialEnv(int(batch_size), make, device=device)
+        env.set_seed(int(seed))
+        return env
+
+    def transforms(self) -> list[Transform]:
+        """The task's own transforms (before the latent code): :func:`driving_transforms`."""
+        return _transform_list(self.small_size)
+
+    def make_env(
+        self,
+        *,
+        batch_size: int | None = None,
+        seed: int = 0,
+        latent: LatentCode,
+        device: torch.device | str | None = None,
+    ) -> TransformedEnv:
+        n = self.n_envs if batch_size is None else int(batch_size)
+        base = self.make_base_env(batch_size=n, seed=seed, device=device)
+        return TransformedEnv(base, Compose(*self.transforms(), latent))
+
+    # ------------------------------------------------------------------ demonstrations
+    def recorder_config(self) -> dict[str, Any]:
+        """The ``infogail-record`` options that record this task's demonstrations."""
+        demos = self.config.get("demos") or {}
+        _, height, width = self.frame_shape
+        return {
+            "episodes_per_mode": int(demos.get("episodes_per_mode", 1)),
+            "horizon": self.horizon,
+            "seed": int(demos.get("seed", 0)),
+            "width": width,
+            "height": height,
+            "small_size": self.small_size,
+            "config": json.dumps(
+                {
+                    "scenario": dict(self.config.get("scenario") or {}),
+                    "expert": dict(self.config.get("expert") or {}),
+                },
+                sort_keys=True,
+            ),
+        }
+
+    def ensure_demos(self, path: Path) -> Path:
+        return ensure_driving_demos(path, env=self.scenario, **self.recorder_config())
+
+    def demo_keys(self) -> list:
+        return [*self.inputs.keys(), "ego", "mode"]
+
+    # ------------------------------------------------------------------ evaluation
+    def trajectory_mode(self, ego: torch.Tensor) -> int:
+        """The mode one episode's ``ego`` ``[T, 8]`` followed (-1: none)."""
+        raise NotImplementedError
+
+    def mode_metrics(
+        self, rollout: TensorDictBase, code_index: torch.Tensor, num_codes: int
+    ) -> dict[str, Any]:
+        ego, alive = _episode_egos(rollout)
+        modes, distances = [], []
+        for e, ok in zip(ego, alive, strict=True):
+            modes.append(self.trajectory_mode(e) if ok else -1)
+            distances.append(float(e[-1, EGO_FIELDS.index("x")] - e[0, EGO_FIELDS.index("x")]))
+        metrics = code_mode_metrics(
+            torch.tensor(modes),
+            code_index,
+            num_codes=num_codes,
+            num_modes=len(self.mode_names),
+        )
+        metrics["crash_rate"] = float(1.0 - sum(alive) / max(len(alive), 1))
+        metrics["mean_distance"] = float(sum(distances) / max(len(distances), 1))
+        metrics["mode_names"] = list(self.mode_names)
+        return metrics
+
+    def trajectories(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
+        return {"ego": _ego_sequence(rollout), "code_index": rollout.get("code_index")[:, 0]}
+
+
+def _ego_sequence(rollout: TensorDictBase) -> torch.Tensor:
+    """``[n, T + 1, 8]``: the ego at each step and after the last one (``[n, T, 8]`` for demos,
+    which store no ``("next", "ego")``)."""
+    ego = rollout.get("ego", None)
+    if ego is None:
+        raise KeyError(
+            "mode_metrics: the rollout lacks 'ego' (the driving env's evaluation-only vector)"
+        )
+    after = rollout.get(("next", "ego"), None)
+    return ego if after is None else torch.cat([ego, after[:, -1:]], dim=1)
+
+
+def _episode_egos(rollout: TensorDictBase) -> tuple[list[torch.Tensor], list[bool]]:
+    """Per trajectory: the ego vectors up to its first end, and whether it ended alive."""
+    if rollout.batch_dims != 2:
+        raise ValueError(
+            f"mode_metrics: the rollout must be [n_traj, T], got batch {tuple(rollout.shape)}"
+        )
+    ego = _ego_sequence(rollout)
+    never = torch.zeros(rollout.shape, dtype=torch.bool, device=ego.device)
+    # demonstrations loaded without their done flags hold whole successful episodes
+    terminated = rollout.get(("next", "terminated"), never).reshape(rollout.shape)
+    done = rollout.get(("next", "done"), never).reshape(rollout.shape)
+    out, alive = [], []
+    for i in range(rollout.shape[0]):
+        ends = done[i].nonzero()
+        last = int(ends[0]) if len(ends) else rollout.shape[1] - 1
+        out.append(ego[i, : last + 2].cpu())
+        alive.append(not bool(terminated[i, : last + 1].any()))
+    return out, alive
+
+
+class PassTask(DrivingTask):
+    """Pass a slower car on the left (mode 0) or the right (mode 1); config ``env=pass``.
+
+    Example:
+        >>> from infogail_trl.tasks import load_task
+        >>> task = load_task({"task": "infogail_trl.tasks.driving:PassTask", "n_envs": 1,
+        ...                   "horizon": 5, "frame": {"width": 64, "height": 32}})
+        >>> task.inputs.observation_shape, task.inputs.critic_observation_shape
+        ((3, 32, 64), (3, 50, 50))
+    """
+
+    scenario = "pass"
+    mode_names = ("left", "right")
+
+    def trajectory_mode(self, ego: torch.Tensor) -> int:
+        return pass_side(ego.numpy())
+
+
+class TurnTask(DrivingTask):
+    """Take the curve in the inner (mode 0) or outer (mode 1) lane; config ``env=turn``."""
+
+    scenario = "turn"
+    mode_names = ("inner", "outer")
+
+    def trajectory_mode(self, ego: torch.Tensor) -> int:
+        straight = float((self.config.get("scenario") or {}).get("straight", 60.0))
+        return turn_lane(ego.numpy(), curve_x=straight)
+
+
+class TrafficTask(DrivingTask):
+    """Long-horizon driving among IDM/MOBIL cars (Table 2: distance); config ``env=traffic``.
+
+    One expert mode (``"drive"``); ``mean_distance`` (x travelled) and ``crash_rate`` are its
+    metrics.
+    """
+
+    scenario = "traffic"
+    mode_names = ("drive",)
+
+    def trajectory_mode(self, ego: torch.Tensor) -> int:
+        return 0
+
+
+# ---------------------------------------------------------------------- recording
+def _parse_overrides(config: str) -> dict[str, Any]:
+    try:
+        parsed = json.loads(config) if config else {}
+    except json.JSONDecodeError as err:
+        raise ValueError(f"driving recorder: --config must be a JSON object: {err}") from None
+    if not isinstance(parsed, dict) or set(parsed) - {"scenario", "expert"}:
+        raise ValueError(
+            "driving recorder: --config must be a JSON object with keys 'scenario' (highway-env "
+            f"config) and/or 'expert' (parameter ranges), got {config!r}"
+        )
+    return parsed
+
+
+def _recording_gym_config(*, horizon: int, width: int, height: int, config: str) -> dict[str, Any]:
+    scenario = dict(_parse_overrides(config).get("scenario") or {})
+    scenario["observation"] = {
+        **dict(scenario.get("observation") or {}),
+        "width": width,
+        "height": height,
+    }
+    scenario["duration"] = horizon / FREQUENCY
+    return scenario
+
+
+def record_driving_demos(
+    writer: DemoWriter,
+    *,
+    env: str,
+    episodes_per_mode: int,
+    horizon: int,
+    seed: int,
+    width: int = 200,
+    height: int = 110,
+    small_size: int = 50,
+    config: str = "{}",
+    max_failures: int | None = None,
+) -> dict[str, int]:
+    """Record ``episodes_per_mode`` successful expert demonstrations of each mode of ``env``.
+
+    Modes alternate (0, 1, 0, 1, ...); a failed attempt (crash, off-road, wrong side or lane,
+    shorter than ``horizon``) is not written and the mode is retried with its next attempt's
+    seeds (:func:`~infogail_trl.experts.driving.episode_seeds`). Each written episode holds
+    ``pixels``, ``pixels_small``, ``aux``, ``ego``, ``action``, ``mode``, ``episode_seed`` and
+    ``("next", reward/done/terminated/truncated)``; the writer commits it at once, so an
+    interrupted recording keeps its complete demonstrations. Returns the failures per mode.
+    """
+    if episodes_per_mode < 1 or horizon < 2:
+        raise ValueError(
+            f"{env} recorder: episodes_per_mode >= 1 and horizon >= 2 are required, got "
+            f"{episodes_per_mode}, {horizon}"
+        )
+    expert_ranges = dict(_parse_overrides(config).get("expert") or {})
+    gym_config = _recording_gym_config(horizon=horizon, width=width, height=height, config=config)
+    torch_env = make_driving_env(env, config=gym_config, small_size=small_size)
+    gym_env = torch_env.base_env._env
+    limit = max_failures if max_failures is not None else 2 * episodes_per_mode + 10
+    names = make_driving_expert(env, mode=0).MODE_NAMES
+    attempts, failures = [0] * len(names), [0] * len(names)
+    try:
+        for _ in range(episodes_per_mode):
+            for mode in range(len(names)):
+                while True:
+                    env_seed, expert_seed = episode_seeds(seed, mode, attempts[mode])
+                    attempts[mode] += 1
+                    expert = make_driving_expert(
+                        env, mode=mode, seed=expert_seed, params=expert_ranges
+                    )
+                    episode = _expert_episode(torch_env, gym_env, expert, env_seed, horizon)
+                    if episode is not None:
+                        writer.write_episode(episode)
+                        break
+                    failures[mode] += 1
+                    if failures[mode] > limit:
+                        raise RuntimeError(
+                            f"{env} recorder: the {names[mode]} expert failed {failures[mode]} "
+                            f"times (limit {limit}); its parameters or the scenario are off"
+                        )
+    finally:
+        torch_env.close()
+    return dict(zip(names, failures, strict=True))
+
+
+def _expert_episode(
+    torch_env: TransformedEnv, gym_env: Any, expert: Any, env_seed: int, horizon: int
+) -> TensorDictBase | None:
+    """One expert episode through the torchrl env, or ``None`` when it failed."""
+    torch_env.set_seed(env_seed)
+    td = torch_env.reset()
+    expert.reset(gym_env)
+
+    def policy(tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set("action", torch.as_tensor(expert(gym_env)))
+
+    with torch.no_grad():
+        traj = torch_env.rollout(horizon, policy, auto_reset=False, tensordict=td)
+    if traj.shape[0] != horizon or bool(traj.get(("next", "terminated")).any()):
+        return None
+    ego = torch.cat([traj.get("ego"), traj.get(("next", "ego"))[-1:]]).numpy()
+    if expert.mode_followed(ego, gym_env) != expert.mode:
+        return None
+    keep = traj.select(*_STORED_KEYS)
+    for key in ("reward", "done", "terminated", "truncated"):
+        keep.set(("next", key), traj.get(("next", key)))
+    keep.set("mode", torch.full((horizon,), expert.mode, dtype=torch.long))
+    keep.set("episode_seed", torch.full((horizon,), env_seed, dtype=torch.long))
+    return keep
+
+
+def _recorder_metadata(
+    env: str,
+    *,
+    episodes_per_mode: int,
+    horizon: int,
+    seed: int,
+    width: int,
+    height: int,
+    small_size: int,
+    config: str,
+) -> dict[str, Any]:
+    expert = make_driving_expert(env, mode=0, params=_parse_overrides(config).get("expert") or {})
+    return {
+        "env_config": {
+            "gym_id": GYM_IDS[env],
+            "config": _recording_gym_config(
+                horizon=horizon, width=width, height=height, config=config
+            ),
+            "small_size": small_size,
+        },
+        "seed": seed,
+        "expert": {
+            "name": type(expert).__name__,
+            "ranges": {k: list(v) for k, v in expert.ranges.items()},
+            "noise": {"theta": expert.noise.theta, "sigma": expert.noise.sigma.tolist()},
+            "episodes_per_mode": episodes_per_mode,
+        },
+        "mode_names": list(expert.MODE_NAMES),
+    }
+
+
+def _recorder(env: str, description: str, *, episodes: int, horizon: int) -> Recorder:
+    def record(writer: DemoWriter, **options: Any) -> None:
+        record_driving_demos(writer, env=env, **options)
+
+    return Recorder(
+        env_id=env,
+        description=description,
+        options=(
+            RecorderOption(
+                "episodes_per_mode", int, episodes, "successful demonstrations per mode"
+            ),
+            RecorderOption("horizon", int, horizon, "steps per demonstration (10 Hz)"),
+            RecorderOption("seed", int, 0, "seed of the episodes and the expert"),
+            RecorderOption("width", int, 200, "frame width [px]"),
+            RecorderOption("height", int, 110, "frame height [px]"),
+            RecorderOption("small_size", int, 50, "side of pixels_small [px]"),
+            RecorderOption(
+                "config",
+                str,
+                "{}",
+                'JSON overrides: {"scenario": {highway-env config}, "expert": {ranges}}',
+            ),
+        ),
+        metadata=partial(_recorder_metadata, env),
+        record=record,
+    )
+
+
+def register_driving_recorders() -> None:
+    """Register the ``pass``, ``turn`` and ``traffic`` recorders of ``infogail-record``.
+
+    Defaults are the paper's sizes: pass and turn 2 x 40 demonstrations of 100 steps, traffic
+    20 of 500 (idempotent).
+    """
+    from infogail_trl.data import available_recorders
+
+    for env, description, episodes, horizon in (
+        ("pass", "pass a slower car on the left or the right (highway-env)", 40, 100),
+        ("turn", "take a curve in the inner or the outer lane (highway-env)", 40, 100),
+        ("traffic", "drive 500 steps among IDM/MOBIL cars (highway-env, one mode)", 20, 500),
+    ):
+        if env not in available_recorders():
+            register_recorder(_recorder(env, description, episodes=episodes, horizon=horizon))
+
+
+register_driving_recorders()
+
+
+def ensure_driving_demos(path: str | os.PathLike[str], *, env: str, **options: Any) -> Path:
+    """The demonstration file of recorder ``env`` with ``options``, recorded if absent.
+
+    An existing file is reused when its metadata records the same recorder and options;
+    otherwise a ``ValueError`` names the differing options.
+    """
+    from infogail_trl.data import get_recorder, read_demo_metadata, record_demos
+
+    wanted = get_recorder(env).resolve(options)
+    path = Path(path)
+    if not path.exists():
+        return record_demos(path, env=env, atomic=True, **wanted)
+    stored = read_demo_metadata(path).get("recorder") or {}
+    if stored.get("env") != env or stored.get("config") != wanted:
+        have = stored.get("config") or {}
+        diff = [f"env: file has {stored.get('env')!r}, requested {env!r}"] * (
+            stored.get("env") != env
+        ) + [
+            f"{k}: file has {have.get(k)!r}, requested {v!r}"
+            for k, v in wanted.items()
+            if have.get(k) != v
+        ]
+        raise ValueError(
+            f"{path} was recorded with another config ({'; '.join(diff)}); delete it or use "
+            "another path"
+        )
+    return path

@@ -1,0 +1,151 @@
+"""The highway-env driving scenarios: frames, aux, termination, seeds, torchrl specs."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import ParallelEnv
+from torchrl.envs.utils import check_env_specs
+
+import infogail_trl.envs  # noqa: F401  (registers the ids)
+from infogail_trl.envs.driving import AUX_DIM, EGO_FIELDS, GYM_IDS, STEERING_RANGE, PassEnv
+from infogail_trl.tasks.driving import make_driving_env
+
+SMALL = {"observation": {"width": 64, "height": 40}}
+SCENARIOS = ["pass", "turn", "traffic"]
+
+
+def _make(scenario: str, **config) -> gym.Env:
+    return gym.make(GYM_IDS[scenario], config={**SMALL, "vehicles_count": 5, **config})
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_frames_are_rendered_not_black(scenario):
+    env = gym.make(GYM_IDS[scenario])  # the default 110 x 200 frame
+    obs, _ = env.reset(seed=0)
+    frames = [obs["pixels"]]
+    for _ in range(5):
+        obs, *_ = env.step(np.zeros(2, np.float32))
+        frames.append(obs["pixels"])
+    for frame in frames:
+        assert frame.shape == (110, 200, 3) and frame.dtype == np.uint8
+        black = (frame.max(axis=-1) < 10).mean()
+        assert black < 0.01, f"{scenario}: {black:.1%} black pixels"
+        assert 60 < frame.mean() < 200 and frame.std() > 5  # grey road, white lines, cars
+    # the ego (yellow-green) is drawn, and the view follows it (frames differ)
+    yellow = (frames[0][..., 0] > 150) & (frames[0][..., 1] > 150) & (frames[0][..., 2] < 100)
+    assert yellow.sum() > 5
+    assert np.all([f.dtype == np.uint8 for f in frames])
+    env.close()
+
+
+def test_aux_holds_speed_previous_actions_and_crash_flag():
+    env = _make("pass", lead_gap=[8.0, 8.0], lead_speed=[10.0, 10.0])
+    obs, _ = env.reset(seed=0)
+    assert obs["aux"].shape == (AUX_DIM,)
+    np.testing.assert_array_equal(obs["aux"][1:], 0.0)
+    a1, a2 = np.array([0.5, 0.1], np.float32), np.array([2.0, -0.2], np.float32)  # a2 clipped
+    obs, *_ = env.step(a1)
+    np.testing.assert_allclose(obs["aux"][1:5], [0.5, 0.1, 0.0, 0.0])
+    obs, *_ = env.step(a2)
+    np.testing.assert_allclose(obs["aux"][1:5], [1.0, -0.2, 0.5, 0.1])
+    speed = env.unwrapped.vehicle.speed
+    assert obs["aux"][0] == pytest.approx(speed / 30.0)
+    assert obs["ego"][EGO_FIELDS.index("speed")] == pytest.approx(speed)
+    terminated = False
+    for _ in range(30):  # straight into the slow lead car 8 m ahead
+        obs, _, terminated, truncated, _ = env.step(np.array([1.0, 0.0], np.float32))
+        if terminated:
+            break
+    assert terminated and env.unwrapped.vehicle.crashed and obs["aux"][-1] == 1.0
+
+
+def test_off_road_terminates_and_steering_is_narrow():
+    env = _make("turn")
+    env.reset(seed=0)
+    assert env.unwrapped.action_type.steering_range[1] == pytest.approx(STEERING_RANGE)
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):  # straight on: leaves the road at the curve
+        _, _, terminated, truncated, _ = env.step(np.zeros(2, np.float32))
+        steps += 1
+    assert terminated and not truncated and not env.unwrapped.vehicle.on_road
+    assert steps < 100
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_episode_ends_after_exactly_duration_steps(scenario):
+    env = _make(scenario, duration=1.2)
+    env.reset(seed=0)
+    steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated) and steps < 20:
+        _, _, terminated, truncated, _ = env.step(np.zeros(2, np.float32))
+        steps += 1
+    assert truncated and not terminated and steps == 12
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_an_episode_seed_reproduces_the_episode(scenario):
+    actions = np.random.default_rng(0).uniform(-0.3, 0.3, (15, 2)).astype(np.float32)
+
+    def episode(seed):
+        env = _make(scenario)
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for a in actions:
+            out.append(env.step(a)[0])
+        env.close()
+        return out
+
+    a, b, c = episode(7), episode(7), episode(8)
+    for x, y in zip(a, b, strict=True):
+        for key in ("pixels", "aux", "ego"):
+            np.testing.assert_array_equal(x[key], y[key])
+    assert not all(np.array_equal(x["ego"], y["ego"]) for x, y in zip(a, c, strict=True))
+
+
+def test_reset_draws_new_scenes_and_keeps_one_viewer():
+    env = PassEnv(config=SMALL)
+    viewer = env.observation_type.viewer
+    egos = [env.reset(seed=s)[0]["ego"] for s in range(4)]
+    assert env.observation_type.viewer is viewer
+    assert len({float(e[EGO_FIELDS.index("other_dx")]) for e in egos}) == 4
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(ValueError, match="observation.*PixelsAux"):
+        PassEnv(config={"observation": {"type": "Kinematics"}})
+    with pytest.raises(TypeError, match="config\\['action'\\] must be a dict"):
+        PassEnv(config={"action": "ContinuousAction"})
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_check_env_specs_gymenv_and_transforms(scenario):
+    env = make_driving_env(scenario, config={**SMALL, "vehicles_count": 5}, seed=0)
+    check_env_specs(env)
+    td = env.rollout(4)
+    assert td["pixels"].shape == (4, 3, 40, 64) and td["pixels"].dtype == torch.uint8
+    assert td["pixels_small"].shape == (4, 3, 50, 50) and td["pixels_small"].dtype == torch.uint8
+    assert td["aux"].shape == (4, AUX_DIM)
+    env.close()
+
+
+def _parallel_worker(scenario: str):
+    return make_driving_env(scenario, config={**SMALL, "vehicles_count": 5})
+
+
+@pytest.mark.parametrize("pair", [("pass", "turn"), ("traffic", "traffic")])
+def test_check_env_specs_parallel_env(pair):
+    from functools import partial
+
+    # fork: the workers need not import torch and highway-env again (spawn takes ~15 s here)
+    env = ParallelEnv(2, [partial(_parallel_worker, s) for s in pair], mp_start_method="fork")
+    try:
+        env.set_seed(0)
+        check_env_specs(env)
+        td = env.rollout(3)
+        assert td["pixels_small"].shape == (2, 3, 3, 50, 50)
+        assert not torch.equal(td["ego"][0], td["ego"][1])
+    finally:
+        env.close()

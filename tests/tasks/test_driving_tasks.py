@@ -1,0 +1,183 @@
+"""The driving tasks: config files, env through the task, recording, demos, mode metrics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torchrl.envs.utils import check_env_specs
+from torchvision.transforms.functional import resize
+
+import infogail_trl.tasks.driving as driving
+from infogail_trl.cli.record import main as record_main
+from infogail_trl.data import DemoWriter, demo_info, load_demos, record_demos
+from infogail_trl.tasks import load_task, make_latent
+from infogail_trl.tasks.driving import PassTask, TurnTask, record_driving_demos
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "env"
+FRAME = ["--width", "64", "--height", "32"]
+
+
+def _env_config(name: str, **overrides) -> dict:
+    cfg = OmegaConf.create({"env": OmegaConf.load(CONFIGS / f"{name}.yaml")})
+    env = OmegaConf.to_container(cfg, resolve=True)["env"]
+    env.update(overrides)
+    return env
+
+
+@pytest.mark.parametrize("name, horizon", [("pass", 100), ("turn", 100), ("traffic", 500)])
+def test_config_files_build_their_tasks(name, horizon):
+    task = load_task(_env_config(name))
+    assert task.can_terminate and task.horizon == horizon
+    inputs = task.inputs
+    assert inputs.observation_key == "pixels" and inputs.observation_shape == (3, 110, 200)
+    assert inputs.critic_observation_key == "pixels_small"
+    assert inputs.critic_observation_shape == (3, 50, 50) and inputs.aux_dim == 6
+    assert task.gym_config()["duration"] == horizon / 10
+    assert task.demo_path(data_root="/x").name.startswith(f"{name}_")
+
+
+def test_task_env_specs_small_frame_from_the_same_frame_and_seeds():
+    task = load_task(_env_config("turn", frame={"width": 64, "height": 32}, horizon=30))
+    env = task.make_env(batch_size=2, seed=3, latent=make_latent({"dim": 2}, seed=0))
+    check_env_specs(env)
+    td = env.rollout(6, break_when_any_done=False)
+    assert td.shape == (2, 6) and td["latent"].shape == (2, 6, 2)
+    expected = resize(td["pixels"].flatten(0, 1), [50, 50], antialias=True)
+    assert torch.equal(td["pixels_small"].flatten(0, 1), expected)
+    rollouts = []
+    for _ in range(2):  # two fresh envs with the same seed: the same episodes
+        fresh = task.make_env(batch_size=2, seed=3, latent=make_latent({"dim": 2}, seed=0))
+        torch.manual_seed(0)
+        rollouts.append(fresh.rollout(6, break_when_any_done=False))
+    a, b = rollouts
+    assert torch.equal(a["pixels"], b["pixels"]) and torch.equal(a["ego"], b["ego"])
+    assert not torch.equal(a["ego"][0], a["ego"][1])  # the two envs differ
+
+
+def test_infogail_record_writes_viewable_successful_demos(tmp_path, capsys):
+    out = tmp_path / "pass.mcap"
+    argv = ["--env", "pass", "--episodes-per-mode", "2", "--horizon", "60", *FRAME]
+    assert record_main([*argv, "--out", str(out)]) == 0
+    assert "4 episodes, 240 steps" in capsys.readouterr().out
+    info = demo_info(out)
+    assert info.complete and info.metadata["mode_names"] == ["left", "right"]
+    assert ("pixels",) in info.image_keys  # frames shown as images by MCAP viewers
+    demos = load_demos(out)
+    assert demos["pixels"].shape[1:] == (3, 32, 64) and demos["pixels_small"].shape[1:] == (
+        3,
+        50,
+        50,
+    )
+    assert demos["mode"].tolist() == [0] * 60 + [1] * 60 + [0] * 60 + [1] * 60
+    assert not demos[("next", "terminated")].any()
+    # every written demo followed its mode: the task scores them as their own modes
+    task = PassTask({"n_envs": 1, "horizon": 60})
+    episodes = torch.stack([demos[demos["episode"] == e] for e in range(4)])
+    metrics = task.mode_metrics(episodes, episodes["mode"][:, 0], 2)
+    assert metrics["modes_reproduced"] == 2 and metrics["code_consistency"] == 1.0
+    assert metrics["crash_rate"] == 0.0 and metrics["mean_distance"] > 100
+    no_flags = task.mode_metrics(episodes.exclude("next"), episodes["mode"][:, 0], 2)
+    assert no_flags["code_consistency"] == 1.0  # loaded without done flags: whole episodes
+
+
+def test_mode_metrics_of_random_rollouts_count_crashes_and_no_mode():
+    task = load_task(_env_config("turn", frame={"width": 32, "height": 16}, horizon=40))
+    env = task.make_env(batch_size=2, seed=0, latent=make_latent({"dim": 2}, seed=0))
+    rollout = env.rollout(40, break_when_any_done=False)  # random steering: off the road
+    rollout.set("code_index", rollout["latent"].argmax(-1))
+    metrics = task.mode_metrics(rollout, rollout["code_index"][:, 0], 2)
+    assert metrics["crash_rate"] == 1.0 and metrics["trajectory_mode"] == [-1, -1]
+    assert metrics["modes_reproduced"] == 0
+    assert task.trajectories(rollout)["ego"].shape == (2, 41, 8)
+
+
+def test_failed_demonstrations_are_never_written(tmp_path):
+    out = tmp_path / "turn.mcap"
+    slow = json.dumps({"expert": {"speed": [0.5, 0.5]}})  # never reaches the curve: no lane
+    writer = DemoWriter(out, metadata={"mode_names": ["inner", "outer"]})
+    with pytest.raises(RuntimeError, match="inner expert failed 3 times"), writer:
+        record_driving_demos(
+            writer,
+            env="turn",
+            episodes_per_mode=1,
+            horizon=30,
+            seed=0,
+            width=32,
+            height=16,
+            config=slow,
+            max_failures=2,
+        )
+    assert demo_info(out).episodes == 0
+
+
+def test_failures_are_retried_with_new_seeds(tmp_path, monkeypatch):
+    real, calls = driving._expert_episode, []
+
+    def flaky(torch_env, gym_env, expert, env_seed, horizon):
+        calls.append(env_seed)
+        return None if len(calls) % 2 else real(torch_env, gym_env, expert, env_seed, horizon)
+
+    monkeypatch.setattr(driving, "_expert_episode", flaky)
+    with DemoWriter(tmp_path / "p.mcap", metadata={"mode_names": ["left", "right"]}) as w:
+        failures = record_driving_demos(
+            w, env="pass", episodes_per_mode=1, horizon=60, seed=0, width=32, height=16
+        )
+    assert failures == {"left": 1, "right": 1} and len(set(calls)) == 4
+    demos = load_demos(tmp_path / "p.mcap")
+    assert sorted(set(demos["episode_seed"].tolist())) == sorted(calls[1::2])
+
+
+def test_an_interrupted_recording_keeps_its_complete_demonstrations(tmp_path, monkeypatch):
+    real, calls = driving._expert_episode, []
+
+    def interrupted(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(driving, "_expert_episode", interrupted)
+    out = tmp_path / "pass.mcap"
+    with pytest.raises(KeyboardInterrupt):
+        record_demos(out, env="pass", episodes_per_mode=5, horizon=60, width=32, height=16)
+    demos = load_demos(out)
+    assert demos["episode"].unique().tolist() == [0, 1] and demos.shape[0] == 120
+
+
+def test_ensure_demos_records_once_then_checks_the_config(tmp_path):
+    cfg = {
+        "n_envs": 1,
+        "horizon": 40,
+        "frame": {"width": 32, "height": 16},
+        "scenario": {"straight": 20.0},
+        "expert": {"switch_s": [5.0, 10.0]},
+        "demos": {"path": "t.mcap", "episodes_per_mode": 1, "seed": 1},
+    }
+    path = TurnTask(cfg).demo_path(data_root=tmp_path)
+    first = TurnTask(cfg).ensure_demos(path)
+    mtime = first.stat().st_mtime_ns
+    assert TurnTask(cfg).ensure_demos(path).stat().st_mtime_ns == mtime
+    loaded = TurnTask(cfg).load_demos(data_root=tmp_path)
+    assert set(loaded.keys()) >= {"pixels", "pixels_small", "aux", "action", "mode", "ego"}
+    other = {**cfg, "demos": {**cfg["demos"], "seed": 2}}
+    with pytest.raises(ValueError, match="seed: file has 1, requested 2"):
+        TurnTask(other).ensure_demos(path)
+
+
+def test_traffic_records_one_mode_among_cars(tmp_path, capsys):
+    out = tmp_path / "traffic.mcap"
+    argv = ["--env", "traffic", "--episodes-per-mode", "1", "--horizon", "30", *FRAME]
+    assert (
+        record_main([*argv, "--config", '{"scenario": {"vehicles_count": 8}}', "--out", str(out)])
+        == 0
+    )
+    demos = load_demos(out)
+    assert demos.shape[0] == 30 and demos["mode"].unique().tolist() == [0]
+    task = load_task(_env_config("traffic", horizon=30))
+    episodes = demos.unsqueeze(0)
+    metrics = task.mode_metrics(episodes, episodes["mode"][:, 0], 1)
+    assert metrics["crash_rate"] == 0.0 and metrics["mean_distance"] > 50

@@ -51,6 +51,11 @@ def _parser(env: str) -> argparse.ArgumentParser:
         "--chunk-size", type=int, default=1 << 20, help="chunk size in bytes (default: 1 MiB)"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    parser.add_argument(
+        "--human",
+        action="store_true",
+        help="drive the demonstrations yourself in a pygame window (10 Hz, keyboard or gamepad)",
+    )
     group = parser.add_argument_group(f"{env} options ({recorder.description})")
     for option in recorder.options:
         group.add_argument(
@@ -78,14 +83,25 @@ def main(argv: list[str] | None = None) -> int:
     recorder = get_recorder(args.env)
     config = {option.name: getattr(args, option.name) for option in recorder.options}
     try:
-        path = record_demos(
-            args.out,
-            env=args.env,
-            compression=args.compression,
-            chunk_size=args.chunk_size,
-            overwrite=args.overwrite,
-            **config,
-        )
+        if args.human:
+            from infogail_trl.recording import record_human_with_options
+
+            path, _ = record_human_with_options(
+                args.env,
+                args.out,
+                config,
+                overwrite=args.overwrite,
+                compression=args.compression,
+            )
+        else:
+            path = record_demos(
+                args.out,
+                env=args.env,
+                compression=args.compression,
+                chunk_size=args.chunk_size,
+                overwrite=args.overwrite,
+                **config,
+            )
         info = demo_info(path)
     except (FileExistsError, ValueError, DemoFormatError) as err:
         print(f"infogail-record: error: {err}", file=sys.stderr)

@@ -531,7 +531,10 @@ def ensure_driving_demos(path: str | os.PathLike[str], *, env: str, **options: A
     """The demonstration file of recorder ``env`` with ``options``, recorded if absent.
 
     An existing file is reused when its metadata records the same recorder and options;
-    otherwise a ``ValueError`` names the differing options.
+    otherwise a ``ValueError`` names the differing options. A person's recording
+    (``infogail-record --human``, recorder kind ``"human"``) is reused when it is of the same
+    scenario with the same frame sizes (``width``, ``height``, ``small_size``): the networks only
+    need the frames to fit.
     """
     from infogail_trl.data import get_recorder, read_demo_metadata, record_demos
 
@@ -540,6 +543,21 @@ def ensure_driving_demos(path: str | os.PathLike[str], *, env: str, **options: A
     if not path.exists():
         return record_demos(path, env=env, atomic=True, **wanted)
     stored = read_demo_metadata(path).get("recorder") or {}
+    if stored.get("kind") == "human":
+        have = stored.get("config") or {}
+        diff = [f"env: file has {stored.get('env')!r}, requested {env!r}"] * (
+            stored.get("env") != env
+        ) + [
+            f"{k}: file has {have.get(k)!r}, requested {wanted.get(k)!r}"
+            for k in ("width", "height", "small_size")
+            if have.get(k) != wanted.get(k)
+        ]
+        if diff:
+            raise ValueError(
+                f"{path}: a human recording that does not fit this task ({'; '.join(diff)}); "
+                "record it with the task's frame sizes"
+            )
+        return path
     if stored.get("env") != env or stored.get("config") != wanted:
         have = stored.get("config") or {}
         diff = [f"env: file has {stored.get('env')!r}, requested {env!r}"] * (

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from omegaconf import OmegaConf
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 from torchvision.transforms.functional import resize
 
@@ -82,6 +83,15 @@ def test_infogail_record_writes_viewable_successful_demos(tmp_path, capsys):
     assert metrics["crash_rate"] == 0.0 and metrics["mean_distance"] > 100
     no_flags = task.mode_metrics(episodes.exclude("next"), episodes["mode"][:, 0], 2)
     assert no_flags["code_consistency"] == 1.0  # loaded without done flags: whole episodes
+    # and a person can look at them: the viewer draws an episode's frames and traces
+    from matplotlib.image import imread
+
+    from infogail_trl.cli.demos import main as demos_main
+
+    png = tmp_path / "pass_episode1.png"
+    assert demos_main(["view", str(out), "--episode", "1", "--out", str(png)]) == 0
+    sheet = imread(png)
+    assert sheet.shape[0] > 100 and sheet[..., :3].std() > 0.05  # not a blank page
 
 
 def test_mode_metrics_of_random_rollouts_count_crashes_and_no_mode():
@@ -166,6 +176,26 @@ def test_ensure_demos_records_once_then_checks_the_config(tmp_path):
     other = {**cfg, "demos": {**cfg["demos"], "seed": 2}}
     with pytest.raises(ValueError, match="seed: file has 1, requested 2"):
         TurnTask(other).ensure_demos(path)
+
+
+def test_a_human_recording_of_the_same_frames_is_the_tasks_demos(tmp_path):
+    from infogail_trl.tasks.driving import ensure_driving_demos
+
+    path = tmp_path / "me.mcap"
+    wanted = {"width": 32, "height": 16, "small_size": 50}
+    recorder = {"env": "pass", "kind": "human", "config": {"episodes": 1, "seed": 0, **wanted}}
+    with DemoWriter(path, metadata={"recorder": recorder, "mode_names": ["left", "right"]}) as w:
+        w.write_episode(
+            TensorDict(
+                action=torch.zeros(3, 2), mode=torch.zeros(3, dtype=torch.long), batch_size=[3]
+            )
+        )
+    options = {"episodes_per_mode": 40, "horizon": 100, "seed": 0, **wanted}
+    assert ensure_driving_demos(path, env="pass", **options) == path
+    with pytest.raises(ValueError, match="width: file has 32, requested 64"):
+        ensure_driving_demos(path, env="pass", **{**options, "width": 64})
+    with pytest.raises(ValueError, match="env: file has 'pass', requested 'turn'"):
+        ensure_driving_demos(path, env="turn", **options)
 
 
 def test_traffic_records_one_mode_among_cars(tmp_path, capsys):

@@ -6,26 +6,7 @@ Example:
     (0.0, 0.0)
 """
 
-from infogail_trl.recording.human import (
-    ACCEL_RAMP,
-    DRIVING_KEYS,
-    STEER_RAMP,
-    DriverInput,
-    HumanRecorder,
-    HumanSession,
-    Ramp,
-    record_human,
-    record_human_with_options,
-)
+from infogail_trl.recording import human
+from infogail_trl.recording.human import *  # noqa: F403
 
-__all__ = [
-    "ACCEL_RAMP",
-    "DRIVING_KEYS",
-    "STEER_RAMP",
-    "DriverInput",
-    "HumanRecorder",
-    "HumanSession",
-    "Ramp",
-    "record_human",
-    "record_human_with_options",
-]
+__all__ = list(human.__all__)

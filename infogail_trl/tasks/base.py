@@ -34,7 +34,7 @@ from typing import Any, ClassVar
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import Compose, EnvBase, Transform, TransformedEnv
 
 from infogail_trl.transforms.latent_code import LatentCode
 
@@ -200,9 +200,15 @@ class Task(abc.ABC):
         latent: LatentCode,
         device: torch.device | str | None = None,
     ) -> TransformedEnv:
-        """``TransformedEnv(base env, latent)``; override to add the task's own transforms."""
+        """The base env with the task's :meth:`transforms`, then the latent code."""
         n = self.n_envs if batch_size is None else int(batch_size)
-        return TransformedEnv(self.make_base_env(batch_size=n, seed=seed, device=device), latent)
+        base = self.make_base_env(batch_size=n, seed=seed, device=device)
+        own = self.transforms()
+        return TransformedEnv(base, Compose(*own, latent) if own else latent)
+
+    def transforms(self) -> list[Transform]:
+        """The task's own transforms, applied before the latent code (default: none)."""
+        return []
 
     def env_factory(
         self, latent_config: Mapping[str, Any], *, batch_size: int | None = None

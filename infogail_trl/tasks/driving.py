@@ -56,7 +56,6 @@ from infogail_trl.experts.driving import (
     turn_lane,
 )
 from infogail_trl.tasks.base import Task, TaskInputs
-from infogail_trl.transforms.latent_code import LatentCode
 
 __all__ = [
     "DrivingTask",
@@ -196,18 +195,6 @@ class DrivingTask(Task):
     def transforms(self) -> list[Transform]:
         """The task's own transforms (before the latent code): :func:`driving_transforms`."""
         return _transform_list(self.small_size)
-
-    def make_env(
-        self,
-        *,
-        batch_size: int | None = None,
-        seed: int = 0,
-        latent: LatentCode,
-        device: torch.device | str | None = None,
-    ) -> TransformedEnv:
-        n = self.n_envs if batch_size is None else int(batch_size)
-        base = self.make_base_env(batch_size=n, seed=seed, device=device)
-        return TransformedEnv(base, Compose(*self.transforms(), latent))
 
     # ------------------------------------------------------------------ demonstrations
     def recorder_config(self) -> dict[str, Any]:

@@ -9,9 +9,11 @@ Rows, one run, one scenario (``--env``), every loop with the same policy:
   (``EnvViewer.display`` does nothing and ``get_image`` returns a constant frame), so the
   difference is what the frames cost;
 - *torchrl GymEnv loop*: torchrl's ``GymEnv``, no transform (the wrapper's cost);
-- *task env loop*: the task's env (``make_driving_env``: ``GymEnv`` + ``PermuteTransform`` +
-  ``Resize`` to ``pixels_small``) + ``LatentCode``, stepped with ``step_and_maybe_reset``
-  and stacked as ``env.rollout`` does: the pipeline without a collector;
+- *task env loop*: the task's env (``make_driving_env``: ``GymEnv`` + ``FrameResize`` to
+  ``pixels_small``) + ``LatentCode``, stepped with ``step_and_maybe_reset`` and stacked as
+  ``env.rollout`` does: the pipeline without a collector;
+- *task env loop, before*: the same with the task env's earlier frames and transforms
+  (``[H, W, 3]`` frames, ``PermuteTransform`` and torchrl's ``Resize``), for comparison;
 - each collector of ``infogail_trl.collectors.make_collector`` on the task env: ``single``,
   ``multisync`` with 1 and with 2 workers (``--workers``).
 
@@ -19,14 +21,20 @@ Every batch is ``--episodes`` whole episodes per worker (reset at its start, as 
 do). The policy is the project's ``make_policy`` on ``aux`` + latent (MLP 128-128, TanhNormal,
 sampled as the trainer collects) with its last layer set to brake gently and steer straight
 (``--brake``), so that episodes run to their horizon instead of ending in a crash: the rows
-compare the per-step pipeline, not reset counts. After ``--warmup`` batches, ``--repeats``
-runs of ``--batches`` batches are timed; the median frames/s is reported, with its ratio to
-the gymnasium loop's (measured first and again last, the mean of both: the load of a shared
-machine drifts) and to the task env loop's. A last table times the per-step pieces
-(rendering, aux/ego vector, frame permute and resize, the policy) in microseconds.
+compare the per-step pipeline, not reset counts. The loops take turns: after ``--warmup``
+batches of each, ``--repeats`` rounds time ``--batches`` batches of every loop in turn (the
+in-process loops and the single collector together; each multi-process collector later, in
+turns with a gymnasium loop of its own), so that each ratio to the gymnasium loop compares two
+loops measured seconds, not minutes, apart under the same load of a shared machine: the table
+gives the median frames/s and the median over rounds of that per-round ratio. A last table
+times the per-step pieces (rendering, the frame copy in each layout, aux/ego vector, the 50x50
+resize with ``FrameResize`` and with torchrl's ``Resize``, the policy) in microseconds, each the
+best of several rounds (the least disturbed by other jobs).
 
-Run: ``nice -n 10 .venv/bin/python bench/driving.py --env pass`` (about 2 minutes on 2 shared
-cores). ``--env`` takes ``pass``, ``turn``, ``traffic`` or their gymnasium ids.
+Run: ``nice -n 10 .venv/bin/python bench/driving.py --env pass`` (5 rounds; about 5 minutes on
+2 cores shared with load average 4-7). On a shared machine, more and shorter rounds give
+steadier ratios: ``--episodes 1 --repeats 30`` (about 9 minutes there). ``--env`` takes
+``pass``, ``turn``, ``traffic`` or their gymnasium ids.
 """
 
 from __future__ import annotations
@@ -39,7 +47,8 @@ import statistics
 import time
 import warnings
 from collections.abc import Callable
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -101,19 +110,26 @@ def bench_policy(*, brake: float) -> torch.nn.Module:
     return policy
 
 
-def _timed(run_batch: Callable[[], Any], *, warmup: int, repeats: int, batches: int):
-    """Seconds of each of ``repeats`` runs of ``batches`` calls, after ``warmup`` calls."""
+def interleaved(
+    loops: dict[str, Callable[[], Any]], *, warmup: int, repeats: int, batches: int
+) -> dict[str, list[float]]:
+    """Seconds of ``batches`` calls of each loop, per round: the loops take turns in each of
+    ``repeats`` rounds (after ``warmup`` calls of each), so that a ratio of two loops measured
+    in the same round sees the same load of a shared machine."""
     # torchrl's multi-process collectors raise this process's torch thread count when they
     # start or shut down; more than one thread on a loaded 2-core machine slows small ops ~10x
     torch.set_num_threads(1)
-    for _ in range(warmup):
-        run_batch()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(batches):
-            run_batch()
-        times.append(time.perf_counter() - start)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        for run_batch in loops.values():
+            for _ in range(warmup):
+                run_batch()
+        times: dict[str, list[float]] = {name: [] for name in loops}
+        for _ in range(repeats):
+            for name, run_batch in loops.items():
+                start = time.perf_counter()
+                for _ in range(batches):
+                    run_batch()
+                times[name].append(time.perf_counter() - start)
     return times
 
 
@@ -132,15 +148,18 @@ def no_frames(shape: tuple[int, int, int]):
         EnvViewer.display, EnvViewer.get_image = display, get_image
 
 
-def gym_loop(gym_id: str, config: dict, policy, *, frames: int, **timing) -> tuple[list, dict]:
-    """The plain gymnasium loop: ``frames`` steps per batch, reset at each batch and episode end."""
+def gym_loop(
+    gym_id: str, config: dict, policy, *, frames: int, stats: dict | None = None
+) -> tuple[Callable[[], None], Callable[[], None]]:
+    """``(one_batch, close)`` of the plain gymnasium loop: ``frames`` steps per batch, reset at
+    each batch and episode end; ``stats`` counts its ``episodes`` and ``steps``."""
     import gymnasium as gym
 
     import infogail_trl.envs  # noqa: F401  (registers the ids)
 
     env = gym.make(gym_id, config=config)
     latent = torch.eye(LATENT_DIM)[0]
-    stats = {"episodes": 0, "steps": 0}
+    stats = {"episodes": 0, "steps": 0} if stats is None else stats
 
     def act(obs) -> np.ndarray:
         td = TensorDict(aux=torch.from_numpy(obs["aux"]), latent=latent)
@@ -155,14 +174,14 @@ def gym_loop(gym_id: str, config: dict, policy, *, frames: int, **timing) -> tup
                 stats["episodes"] += 1
                 obs, _ = env.reset()
 
-    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-        times = _timed(one_batch, **timing)
-    env.close()
-    return times, stats
+    return one_batch, env.close
 
 
-def torchrl_loop(make_env: Callable[[], EnvBase], policy, *, frames: int, **timing) -> list:
-    """``policy`` then ``step_and_maybe_reset`` in a loop, stacked as ``env.rollout`` does."""
+def torchrl_loop(
+    make_env: Callable[[], EnvBase], policy, *, frames: int
+) -> tuple[Callable[[], TensorDictBase], Callable[[], None]]:
+    """``(one_batch, close)``: ``policy`` then ``step_and_maybe_reset`` in a loop, stacked as
+    ``env.rollout`` does."""
     env = make_env()
 
     def one_batch() -> TensorDictBase:
@@ -174,14 +193,13 @@ def torchrl_loop(make_env: Callable[[], EnvBase], policy, *, frames: int, **timi
             out.append(step)
         return torch.stack(out, dim=-1)
 
-    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-        times = _timed(one_batch, **timing)
-    env.close()
-    return times
+    return one_batch, env.close
 
 
-def collector_loop(kind: str, env_fn: TaskEnvFn, policy, *, workers: int, frames: int, **timing):
-    """(seconds per timed run, start-up seconds) of one ``make_collector`` kind."""
+def collector_loop(
+    kind: str, env_fn: TaskEnvFn, policy, *, workers: int, frames: int, stack: ExitStack
+) -> tuple[Callable[[], TensorDictBase], float]:
+    """``(next batch, start-up seconds)`` of one ``make_collector`` kind, shut down by ``stack``."""
     start = time.perf_counter()
     collector = make_collector(
         kind,
@@ -191,21 +209,23 @@ def collector_loop(kind: str, env_fn: TaskEnvFn, policy, *, workers: int, frames
         num_workers=workers,
         seed=SEED,
     )
-    with closing_collector(collector):
-        iterator = iter(collector)
-        next(iterator)
-        startup = time.perf_counter() - start
-        times = _timed(lambda: next(iterator), **timing)
-    return times, startup
+    stack.enter_context(closing_collector(collector))
+    iterator = iter(collector)
+    next(iterator)
+    return partial(next, iterator), time.perf_counter() - start
 
 
-def pieces(scenario: str, config: dict, policy, *, calls: int = 200) -> list[tuple[str, float]]:
-    """Microseconds per call of each per-step piece, on one env after a few steps."""
+def pieces(
+    scenario: str, config: dict, policy, *, calls: int = 10, rounds: int = 20
+) -> list[tuple[str, float]]:
+    """Microseconds per call of each per-step piece, on one env after a few steps (the best of
+    ``rounds`` rounds of ``calls`` calls)."""
     torch.set_num_threads(1)
     import gymnasium as gym
-    from torchrl.envs import PermuteTransform, Resize
+    from torchrl.envs import Resize
 
     from infogail_trl.envs.driving import _ego
+    from infogail_trl.tasks.driving import FrameResize
 
     env = gym.make(SCENARIOS[scenario], config=config)
     env.reset(seed=SEED)
@@ -217,25 +237,39 @@ def pieces(scenario: str, config: dict, policy, *, calls: int = 200) -> list[tup
 
     def us(fn: Callable[[], Any]) -> float:
         fn()
-        start = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        return (time.perf_counter() - start) / calls * 1e6
+        best = math.inf
+        for _ in range(rounds):
+            start = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            best = min(best, (time.perf_counter() - start) / calls * 1e6)
+        return best
 
     obs = obs_type.observe()
-    pixels = torch.from_numpy(obs["pixels"])
-    permute = PermuteTransform((-1, -3, -2), in_keys=["pixels"])
-    resize = Resize(50, 50, in_keys=["pixels"], out_keys=["pixels_small"])
-    chw = permute._apply_transform(pixels)
+    chw = torch.from_numpy(obs["pixels"])
+    image = viewer.get_image()
+    small = {"in_keys": ["pixels"], "out_keys": ["pixels_small"]}
+    frame_resize, torchrl_resize = FrameResize(50, 50, **small), Resize(50, 50, **small)
     policy_td = TensorDict(aux=torch.from_numpy(obs["aux"]), latent=torch.eye(LATENT_DIM)[0])
     rows = [
         ("env.step (simulation + observation)", us(lambda: base.step(np.zeros(2, np.float32)))),
         ("viewer.display (draw the frame)", us(viewer.display)),
-        ("viewer.get_image (copy it out)", us(viewer.get_image)),
+        ("viewer.get_image (pygame's [W,H,3] array)", us(viewer.get_image)),
+        (
+            "frame copy to [3,H,W] (layout CHW, the default)",
+            us(lambda: np.ascontiguousarray(image.transpose(2, 0, 1))),
+        ),
+        ("frame copy to [H,W,3] (layout HWC)", us(lambda: np.ascontiguousarray(image))),
         ("aux + ego vectors", us(lambda: (_ego(base, vehicle), vehicle.speed / 30.0))),
         ("whole observe()", us(obs_type.observe)),
-        ("PermuteTransform [H,W,3]->[3,H,W]", us(lambda: permute._apply_transform(pixels))),
-        ("Resize to 50x50 (pixels_small)", us(lambda: resize._apply_transform(chw))),
+        (
+            "FrameResize to 50x50 (pixels_small, uint8)",
+            us(lambda: frame_resize._apply_transform(chw)),
+        ),
+        (
+            "torchrl Resize to 50x50 (float round trip)",
+            us(lambda: torchrl_resize._apply_transform(chw)),
+        ),
         ("policy (MLP + TanhNormal sample)", us(lambda: policy(policy_td.clone()))),
     ]
     env.close()
@@ -250,8 +284,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--horizon", type=int, default=100, help="steps per episode")
     parser.add_argument("--episodes", type=int, default=2, help="episodes per worker per batch")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--batches", type=int, default=2, help="timed batches per measure")
+    parser.add_argument("--repeats", type=int, default=5, help="rounds of the loops in turn")
+    parser.add_argument("--batches", type=int, default=1, help="timed batches per loop a round")
     parser.add_argument("--warmup", type=int, default=1, help="untimed batches first")
     parser.add_argument("--brake", type=float, default=0.5, help="the policy's mean braking")
     args = parser.parse_args(argv)
@@ -274,22 +308,10 @@ def main(argv: list[str] | None = None) -> None:
         f"average at start {load[0]:.2f} (shared machine: other jobs run alongside); torch "
         f"{torch.__version__}, 1 thread per process. {gym_id}, frames {args.height}x"
         f"{args.width}, {args.horizon} steps per episode, {args.episodes} episodes per worker "
-        f"per batch; median of {args.repeats} measures of {args.batches} batches\n"
+        f"per batch; {args.repeats} rounds of {args.batches} batches per loop\n"
     )
     started = time.perf_counter()
-    rows: list[tuple[str, int, float, float | None]] = []  # name, workers, frames/s, start-up
-
-    times, stats = gym_loop(gym_id, config, policy, frames=frames, **timing)
-
-    def fps_of(times: list[float], workers: int = 1) -> float:
-        return statistics.median(frames * workers * args.batches / t for t in times)
-
-    gym_fps = fps_of(times)
-    rows.append(("gymnasium loop (frames)", 1, gym_fps, None))
-    mean_len = stats["steps"] / max(stats["episodes"], 1)
-    with no_frames((args.height, args.width, 3)):
-        times, _ = gym_loop(gym_id, config, policy, frames=frames, **timing)
-    rows.append(("gymnasium loop, no frames", 1, fps_of(times), None))
+    stats = {"episodes": 0, "steps": 0}
 
     def plain_gym_env() -> EnvBase:
         from infogail_trl.tasks.driving import _gym_env
@@ -298,42 +320,90 @@ def main(argv: list[str] | None = None) -> None:
         env.set_seed(SEED)
         return TransformedEnv(env, LatentCode(LATENT_DIM, seed=SEED))
 
-    times = torchrl_loop(plain_gym_env, policy, frames=frames, **timing)
-    rows.append(("torchrl GymEnv loop (+ LatentCode)", 1, fps_of(times), None))
-    times = torchrl_loop(lambda: env_fn(SEED), policy, frames=frames, **timing)
-    task_fps = fps_of(times)
-    rows.append(("task env loop (+ Permute, Resize)", 1, task_fps, None))
+    def task_env_before() -> EnvBase:
+        from torchrl.envs import Compose, GymEnv, PermuteTransform, Resize
 
-    for kind, workers in (("single", 1), ("multisync", 1), ("multisync", args.workers)):
-        times, startup = collector_loop(
-            kind, env_fn, policy, workers=workers, frames=frames, **timing
+        hwc = {**config, "observation": {**config["observation"], "layout": "HWC"}}
+        env = GymEnv(gym_id, config=hwc)
+        env.set_seed(SEED)
+        small = Resize(50, 50, in_keys=["pixels"], out_keys=["pixels_small"])
+        permute = PermuteTransform((-1, -3, -2), in_keys=["pixels"])
+        return TransformedEnv(env, Compose(permute, small, LatentCode(LATENT_DIM, seed=SEED)))
+
+    def without_frames(run_batch: Callable[[], None]) -> Callable[[], None]:
+        def run() -> None:
+            with no_frames((args.height, args.width, 3)):
+                run_batch()
+
+        return run
+
+    # name -> (workers, seconds per round, gymnasium loop seconds in the same rounds, start-up)
+    rows: dict[str, tuple[int, list[float], list[float], float | None]] = {}
+    with ExitStack() as stack:
+        gym_batch, close = gym_loop(gym_id, config, policy, frames=frames, stats=stats)
+        stack.callback(close)
+        loops = {"gymnasium loop (frames)": gym_batch}
+        no_frames_batch, close = gym_loop(gym_id, config, policy, frames=frames)
+        stack.callback(close)
+        loops["gymnasium loop, no frames"] = without_frames(no_frames_batch)
+        for name, make in (
+            ("torchrl GymEnv loop (+ LatentCode)", plain_gym_env),
+            ("task env loop (+ FrameResize)", lambda: env_fn(SEED)),
+            ("task env loop, before ([H,W,3] + Permute + Resize)", task_env_before),
+        ):
+            loops[name], close = torchrl_loop(make, policy, frames=frames)
+            stack.callback(close)
+        single, startup = collector_loop(
+            "single", env_fn, policy, workers=1, frames=frames, stack=stack
         )
-        fps = fps_of(times, workers)
-        rows.append((f"collector {kind}", workers, fps, startup))
+        loops["collector single"] = single
+        times = interleaved(loops, **timing)
+        gym_times = times["gymnasium loop (frames)"]
+        for name, seconds in times.items():
+            rows[name] = (1, seconds, gym_times, startup if name == "collector single" else None)
+    for kind, workers in (("multisync", 1), ("multisync", args.workers)):
+        with ExitStack() as stack:  # one multi-process collector at a time, beside the baseline
+            gym_batch, close = gym_loop(gym_id, config, policy, frames=frames)
+            stack.callback(close)
+            batch, startup = collector_loop(
+                kind, env_fn, policy, workers=workers, frames=frames, stack=stack
+            )
+            times = interleaved({"gym": gym_batch, kind: batch}, **timing)
+            name = f"collector {kind}, {workers} worker{'s' * (workers > 1)}"
+            rows[name] = (workers, times[kind], times["gym"], startup)
 
-    # the baseline again at the end: the load of a shared machine drifts during the run
-    times, _ = gym_loop(gym_id, config, policy, frames=frames, **timing)
-    rows.append(("gymnasium loop (frames), again at the end", 1, fps_of(times), None))
-    gym_fps = statistics.mean([rows[0][2], rows[-1][2]])
+    def fps(seconds: list[float], workers: int = 1) -> list[float]:
+        return [frames * workers * args.batches / t for t in seconds]
 
+    def paired(name: str) -> float:
+        """Median over rounds of this loop's frames/s over the gymnasium loop's in that round."""
+        workers, seconds, gym_seconds, _ = rows[name]
+        mine, gym = fps(seconds, workers), fps(gym_seconds)
+        return statistics.median(a / b for a, b in zip(mine, gym, strict=True))
+
+    task_fps = statistics.median(fps(rows["task env loop (+ FrameResize)"][1]))
+    mean_len = stats["steps"] / max(stats["episodes"], 1)
     print(f"### {gym_id}: env steps/s and frames/s (mean episode length {mean_len:.0f} steps)\n")
     print(
-        "ratios against the mean of the two gymnasium loops with frames "
-        f"({gym_fps:,.0f} frames/s) and against the task env loop\n"
+        "frames/s: the median over rounds; vs gymnasium loop: the median over rounds of the "
+        "ratio to the gymnasium loop with frames measured in the same round (the rows below the "
+        "single collector have their own gymnasium loop, run in turns with them); vs task env "
+        "loop: the ratio of medians\n"
     )
     print("| loop | workers | start-up (s) | frames/s | vs gymnasium loop | vs task env loop |")
     print("|---|---|---|---|---|---|")
-    for name, workers, fps, startup in rows:
+    for name, (workers, seconds, _, startup) in rows.items():
         up = "-" if startup is None else f"{startup:.1f}"
+        median_fps = statistics.median(fps(seconds, workers))
         print(
-            f"| {name} | {workers} | {up} | {fps:,.0f} | {fps / gym_fps:.2f} | "
-            f"{fps / task_fps:.2f} |"
+            f"| {name} | {workers} | {up} | {median_fps:,.0f} | {paired(name):.2f} | "
+            f"{median_fps / task_fps:.2f} |"
         )
-    single = next(fps for name, _, fps, _ in rows if name == "collector single")
-    verdict = "meets" if single / gym_fps >= 0.85 else "MISSES"
+    single = paired("collector single")
+    verdict = "meets" if single >= 0.85 else "MISSES"
     print(
-        f"\nsingle collector / gymnasium loop = {single / gym_fps:.2f} ({verdict} the >= 0.85 "
-        f"target: pipeline overhead {100 * (1 - single / gym_fps):.0f} %)\n"
+        f"\nsingle collector / gymnasium loop = {single:.2f} ({verdict} the >= 0.85 target: "
+        f"pipeline overhead {100 * (1 - single):.0f} %)\n"
     )
     print("### per-step pieces (microseconds per call, one process)\n")
     print("| piece | us per call |")

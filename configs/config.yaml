@@ -5,8 +5,12 @@ defaults:
   - algo: infogail
   - policy_opt: trpo
   - collector: single
+  - model: mlp
   - _self_
   - experiment: null
+  # compute budget of a visual experiment, applied after it: quick (tests), cpu (this 2-core
+  # machine), faithful (the authors' trunk and steps, for a GPU); null: the experiment's own
+  - profile: null
 
 name: ${env.name}_${algo.name}
 seed: 0
@@ -27,17 +31,8 @@ latent:
   prior: categorical   # categorical | uniform | gaussian
   probs: null
 
-model:
-  hidden: [128, 128]
-  critic_hidden: [128, 128]
-  posterior_hidden: [128, 128]
-  activation: tanh
-  # piecewise-linear: a weight-clipped WGAN critic with tanh units collapses to a linear map
-  critic_activation: leaky_relu
-  posterior_activation: tanh
-  log_std: -2.0
-  learn_std: false
-  bounded: false
+# the networks: configs/model/ (mlp: vector states, everything concatenated; visual: the
+# authors' layout on frames and feature maps), e.g. model=visual model.hidden=[64,64]
 
 eval:
   episodes_per_code: 30

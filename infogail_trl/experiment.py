@@ -182,19 +182,82 @@ class Networks:
     posterior: Posterior
 
 
+#: The keys of ``cfg.model`` (``configs/model/*.yaml``); keys a config leaves out take the
+#: builders' defaults (layouts ``concat``; conv 256-256 for pi and V, 32-64-128 for D and Q).
+MODEL_KEYS = (
+    "hidden",
+    "critic_hidden",
+    "posterior_hidden",
+    "activation",
+    "critic_activation",
+    "posterior_activation",
+    "layout",
+    "value_layout",
+    "conv_channels",
+    "conv_strides",
+    "critic_conv_channels",
+    "critic_conv_strides",
+    "posterior_conv_channels",
+    "posterior_conv_strides",
+    "log_std",
+    "learn_std",
+    "bounded",
+    "head_init_std",
+)
+
+
+def _model_options(cfg: DictConfig) -> dict[str, Any]:
+    """``cfg.model`` as a plain dict; unknown keys are errors naming the valid ones."""
+    if "model" not in cfg or cfg.model is None:
+        raise KeyError("config: missing the 'model' section (configs/model/, e.g. model=mlp)")
+    m = OmegaConf.to_container(cfg.model, resolve=True)
+    unknown = sorted(set(m) - set(MODEL_KEYS))
+    if unknown:
+        raise KeyError(
+            f"config: unknown model option(s) {unknown}; valid options: {sorted(MODEL_KEYS)}"
+        )
+    return m
+
+
+def _conv_options(m: Mapping[str, Any], prefix: str, *fallbacks: str) -> dict[str, Any]:
+    """``conv_channels`` / ``conv_strides`` of the first of ``prefix, *fallbacks`` that sets them.
+
+    None set: ``{}`` (the builder's default trunk).
+    """
+    for p in (prefix, *fallbacks):
+        channels, strides = m.get(f"{p}conv_channels"), m.get(f"{p}conv_strides")
+        if (channels is None) != (strides is None):
+            raise KeyError(
+                f"config: model.{p}conv_channels and model.{p}conv_strides go together "
+                f"(got {channels!r} and {strides!r})"
+            )
+        if channels is not None:
+            return {
+                "conv_channels": tuple(int(c) for c in channels),
+                "conv_strides": tuple(int(s) for s in strides),
+            }
+    return {}
+
+
 def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
     """Policy, value, critic and posterior for the task of ``cfg`` (sizes from ``cfg.model``).
 
     The inputs (keys, shapes, action size) come from the task's
-    :attr:`~infogail_trl.tasks.Task.inputs`.
+    :attr:`~infogail_trl.tasks.Task.inputs`; the layout from ``cfg.model``
+    (``configs/model/mlp.yaml``: the circles MLPs; ``configs/model/visual.yaml``: the authors'
+    visual networks). Options a config leaves out (e.g. a run folder's ``config.yaml`` written
+    before they existed) keep the builders' defaults.
     """
     task = build_task(cfg) if task is None else task
     inputs = task.inputs
-    m = cfg.model
+    m = _model_options(cfg)
     latent_dim, action_dim = int(cfg.latent.dim), int(inputs.action_dim)
     discrete = str(cfg.latent.get("prior", "categorical")) == "categorical"
-    hidden = tuple(m.hidden)
-    act = str(m.activation)
+    hidden = tuple(m["hidden"])
+    act = str(m["activation"])
+    log_std = m["log_std"]
+    log_std = [float(v) for v in log_std] if isinstance(log_std, list) else float(log_std)
+    head_init_std = m.get("head_init_std")
     state, critic_state = inputs.state_kwargs(critic=False), inputs.state_kwargs(critic=True)
     return Networks(
         policy=make_policy(
@@ -203,16 +266,27 @@ def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
             latent_dim=latent_dim,
             hidden=hidden,
             activation=act,
-            log_std=float(m.log_std),
-            learn_std=bool(m.learn_std),
+            log_std=log_std,
+            learn_std=bool(m["learn_std"]),
             bounded=bool(m.get("bounded", False)),
+            layout=str(m.get("layout", "concat")),
+            head_init_std=None if head_init_std is None else float(head_init_std),
+            **_conv_options(m, ""),
         ),
-        value=make_value(**state, latent_dim=latent_dim, hidden=hidden, activation=act),
+        value=make_value(
+            **state,
+            latent_dim=latent_dim,
+            hidden=hidden,
+            activation=act,
+            layout=str(m.get("value_layout", "concat")),
+            **_conv_options(m, ""),
+        ),
         critic=make_critic(
             **critic_state,
             action_dim=action_dim,
             hidden=tuple(m.get("critic_hidden", hidden)),
             activation=str(m.get("critic_activation", act)),
+            **_conv_options(m, "critic_"),
         ),
         posterior=make_posterior(
             **critic_state,
@@ -221,14 +295,27 @@ def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
             discrete=discrete,
             hidden=tuple(m.get("posterior_hidden", hidden)),
             activation=str(m.get("posterior_activation", act)),
+            **_conv_options(m, "posterior_", "critic_"),
         ),
     )
 
 
-def load_expert_demos(cfg: DictConfig, *, task: Task | None = None) -> TensorDictBase:
-    """The task's expert (s, a) pairs (with ``mode`` labels), recorded on first use."""
+def load_expert_demos(
+    cfg: DictConfig, *, task: Task | None = None, split: str = "all"
+) -> TensorDictBase:
+    """The task's expert (s, a) pairs (with ``mode`` labels), recorded on first use.
+
+    ``split``: ``"all"``, ``"train"`` (what the trainer imitates) or ``"heldout"`` (what the
+    posterior is scored on), as :meth:`~infogail_trl.tasks.Task.split_demos` divides them.
+    """
     task = build_task(cfg) if task is None else task
-    return task.load_demos(data_root=cfg.get("data_root", None))
+    if split not in _SPLITS:
+        raise ValueError(f"load_expert_demos: split must be one of {_SPLITS}, got {split!r}")
+    demos = task.load_demos(data_root=cfg.get("data_root", None))
+    return demos if split == "all" else task.split_demos(demos)[_SPLITS.index(split) - 1]
+
+
+_SPLITS = ("all", "train", "heldout")
 
 
 def build_collector(
@@ -278,9 +365,15 @@ def build_trainer(
     run_dir: str | os.PathLike | None = None,
     logger: Any = None,
     expert: TensorDictBase | None = None,
+    heldout: TensorDictBase | None = None,
     evaluate: bool = True,
 ) -> InfoGAILTrainer:
-    """The :class:`InfoGAILTrainer` of ``cfg`` (expert data loaded unless given)."""
+    """The :class:`InfoGAILTrainer` of ``cfg``.
+
+    ``expert``: the demonstrations to imitate, ``heldout``: those the posterior is scored on
+    during training; both default to the task's split (:meth:`~infogail_trl.tasks.Task.
+    split_demos`) of its demonstrations.
+    """
     config = trainer_config(cfg)
     device = resolve_device(str(cfg.get("device", "auto")))
     torch.manual_seed(config.seed)
@@ -289,8 +382,11 @@ def build_trainer(
     env = create_env_fn(config.seed)
     latent = find_latent(env)
     nets = build_networks(cfg, task=task)
-    expert = load_expert_demos(cfg, task=task) if expert is None else expert
-    evaluate_fn = make_evaluate_fn(cfg, expert=expert) if evaluate else None
+    if expert is None:
+        expert, split_heldout = task.split_demos(load_expert_demos(cfg, task=task))
+        heldout = split_heldout if heldout is None else heldout
+    heldout = expert if heldout is None else heldout
+    evaluate_fn = make_evaluate_fn(cfg, expert=heldout) if evaluate else None
     collector = build_collector(
         cfg, create_env_fn=create_env_fn, policy=nets.policy, config=config, device=device
     )
@@ -421,9 +517,10 @@ class LoadedRun:
         """``factory(batch_size)``: fresh envs holding ``latent`` (for evaluation rollouts)."""
         return env_factory(self.config, latent)
 
-    def expert(self) -> TensorDictBase:
-        """The run's expert demonstrations (with their ``mode`` labels, for evaluation)."""
-        return load_expert_demos(self.config, task=self.task)
+    def expert(self, split: str = "heldout") -> TensorDictBase:
+        """The run's expert demonstrations (with their ``mode`` labels, for evaluation):
+        by default those held out of its training (all of them where none were)."""
+        return load_expert_demos(self.config, task=self.task, split=split)
 
 
 def load_run(run_dir: str | os.PathLike) -> LoadedRun:

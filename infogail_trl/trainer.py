@@ -19,6 +19,7 @@ included), in memory on the device or memory-mapped on disk (``buffer_storage="m
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
@@ -184,6 +185,23 @@ class TrainerConfig:
             )
 
 
+def _timed(step: str) -> Callable:
+    """Adds a method's wall time to ``self.step_times[step]`` (reported as ``time/<step>``)."""
+
+    def wrap(method: Callable) -> Callable:
+        @functools.wraps(method)
+        def timed(self: InfoGAILTrainer, *args: Any, **kwargs: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return method(self, *args, **kwargs)
+            finally:
+                self.step_times[step] = time.perf_counter() - start
+
+        return timed
+
+    return wrap
+
+
 class InfoGAILTrainer:
     """Trains pi(a|s,c) against expert demonstrations with InfoGAIL (or GAIL with lambda_info=0).
 
@@ -274,6 +292,8 @@ class InfoGAILTrainer:
         self.evaluate_fn = evaluate_fn
         self.iteration = 0
         self.frames = 0
+        #: wall seconds of each step of the last iteration (collect, critic, posterior, ...)
+        self.step_times: dict[str, float] = {}
         self._closed = False
         self._hooks: dict[str, list[Callable[..., Any]]] = {name: [] for name in HOOKS}
         self.history: list[dict[str, float]] = []
@@ -485,6 +505,7 @@ class InfoGAILTrainer:
         self.collector.update_policy_weights_()
         return losses
 
+    @_timed("collect")
     def collect(self) -> TensorDictBase:
         """One batch of trajectories ``[n_envs, T]`` from the policy (codes held per episode)."""
         if self._closed:
@@ -520,6 +541,7 @@ class InfoGAILTrainer:
             return c.critic_steps + round(c.critic_warmup_steps * left)
         return c.critic_steps
 
+    @_timed("critic")
     def update_critic(self) -> dict[str, float]:
         """``critic_steps()`` steps of the critic on generated vs expert minibatches."""
         stats: dict[str, float] = {}
@@ -538,6 +560,7 @@ class InfoGAILTrainer:
             stats = {k: float(v.detach()) for k, v in out.items()}
         return stats
 
+    @_timed("posterior")
     def update_posterior(self) -> dict[str, float]:
         """``posterior_steps`` Adam steps of Q on generated pairs.
 
@@ -556,6 +579,7 @@ class InfoGAILTrainer:
             stats = {k: float(v.detach()) for k, v in out.items()}
         return stats
 
+    @_timed("rewards")
     @torch.no_grad()
     def compute_rewards(self, batch: TensorDictBase) -> dict[str, float]:
         """Rewrite ``("next", "reward")`` with the updated D and Q (and lambda0 env reward)."""
@@ -569,6 +593,7 @@ class InfoGAILTrainer:
         stats["reward"] = float(batch["next", "reward"].mean())
         return stats
 
+    @_timed("policy")
     def update_policy(self, batch: TensorDictBase) -> dict[str, float]:
         """GAE with V(s, c), then a TRPO step and value regression (or PPO epochs)."""
         with torch.no_grad():
@@ -622,6 +647,7 @@ class InfoGAILTrainer:
     def train_iteration(self) -> dict[str, float]:
         """One full iteration; returns its statistics (also logged)."""
         t0 = time.perf_counter()
+        self.step_times.clear()
         batch = self.collect()
         self._run_hooks("after_collect", batch)
         self.extend_generated(batch)
@@ -635,6 +661,7 @@ class InfoGAILTrainer:
         stats["iteration"] = self.iteration
         stats["frames"] = self.frames
         stats["iteration_time"] = time.perf_counter() - t0
+        stats.update({f"time/{step}": seconds for step, seconds in self.step_times.items()})
         if self.evaluate_fn is not None and self.config.eval_every > 0:
             if self.iteration % self.config.eval_every == 0:
                 stats.update(

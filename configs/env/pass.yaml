@@ -14,6 +14,16 @@ frame:
   width: 200
   height: 110
 small_size: 50
+# the policy's and V's input: a frozen ResNet trunk's `features` of `pixels` (null: raw pixels).
+# CPU profile (measured in bench/features.py); the authors' (GPU): resnet50, layer3, no resize,
+# weights: imagenet (downloaded by torchvision; this machine has no internet: random init)
+features:
+  arch: resnet18
+  layer: layer2
+  weights: null
+  seed: 0
+  resize: [55, 100]
+  batch_size: 256
 # highway-env config overrides (see infogail_trl/envs/driving.py for the defaults)
 scenario: {}
 # the scripted expert's per-demonstration parameter ranges, {name: [low, high]}

@@ -196,9 +196,14 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     (run_dir / "config.yaml").write_text(config_yaml)
     t0 = time.perf_counter()
     task = build_task(cfg)
-    expert_with_modes = load_expert_demos(cfg, task=task)
+    # the posterior is scored on demonstrations held out of training (env.demos.heldout_share)
+    expert_with_modes, heldout = task.split_demos(load_expert_demos(cfg, task=task))
     trainer = build_trainer(
-        cfg, run_dir=run_dir, logger=_make_logger(cfg, run_dir), expert=expert_with_modes
+        cfg,
+        run_dir=run_dir,
+        logger=_make_logger(cfg, run_dir),
+        expert=expert_with_modes,
+        heldout=heldout,
     )
     with trainer:
         expert = trainer.expert_data
@@ -212,12 +217,14 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             trainer.train()
         trainer.save_checkpoint(run_dir / "checkpoint.pt")
     train_time = time.perf_counter() - t0
+    # closing a torchrl SerialEnv raises torch's thread count to its own default: back to ours
+    torch.set_num_threads(int(cfg.get("threads", 1)))
 
     metrics = evaluate_policy(
         cfg,
         policy=trainer.policy,
         posterior=trainer.posterior if cfg.algo.get("adversarial", True) else None,
-        expert=expert_with_modes,
+        expert=heldout,
         return_trajectories=True,
         task=task,
     )
@@ -230,6 +237,7 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             "env_frames": trainer.frames,
             "train_wall_time_s": round(train_time, 2),
             "expert_pairs": int(expert.shape[0]),
+            "heldout_pairs": int(heldout.shape[0]) if heldout is not expert_with_modes else 0,
         }
     )
     trajectories = metrics.pop("trajectories")

@@ -4,8 +4,9 @@ Each scenario is a highway-env env with continuous ``[acceleration, steering]`` 
 ``[-1, 1]^2`` (steering mapped to +-pi/8 rad: the default +-pi/4 is far too large at 25 m/s),
 10 Hz (one simulation step per action), and a dict observation from :class:`PixelsAuxObservation`:
 
-- ``pixels``: the top-down RGB frame, ``uint8 [H, W, 3]`` (rendered offscreen; 110 x 200 by
-  default, the paper's crop size);
+- ``pixels``: the top-down RGB frame, ``uint8 [3, H, W]`` channels first, as torch and the
+  demonstration files hold it (rendered offscreen; 110 x 200 by default, the paper's crop size;
+  ``config={"observation": {"layout": "HWC"}}`` gives gymnasium's ``[H, W, 3]``);
 - ``aux``: ``float32 [6]``: speed / ``speed_scale``, the applied actions at t-1 and t-2, and the
   crash flag (the paper's "damage");
 - ``ego``: ``float32 [8]`` for evaluation only (never a network input): ego x, y, heading,
@@ -28,7 +29,7 @@ Example:
     >>> env = gym.make("infogail_trl/Pass-v0")
     >>> obs, info = env.reset(seed=0)
     >>> obs["pixels"].shape, obs["pixels"].dtype.name, obs["aux"].shape
-    ((110, 200, 3), 'uint8', (6,))
+    ((3, 110, 200), 'uint8', (6,))
     >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample() * 0)
     >>> bool(obs["pixels"].mean() > 50), terminated
     (True, False)
@@ -56,6 +57,7 @@ __all__ = [
     "EGO_DIM",
     "EGO_FIELDS",
     "GYM_IDS",
+    "PIXEL_LAYOUTS",
     "STEERING_RANGE",
     "PassEnv",
     "PixelsAuxObservation",
@@ -73,6 +75,8 @@ EGO_FIELDS = ("x", "y", "heading", "speed", "lane", "lateral", "other_dx", "othe
 EGO_DIM = len(EGO_FIELDS)
 #: Registered gymnasium ids, by scenario name.
 GYM_IDS = dict(DRIVING_GYM_IDS)
+#: ``pixels`` layouts of :class:`PixelsAuxObservation`: ``[3, H, W]`` or ``[H, W, 3]``.
+PIXEL_LAYOUTS = ("CHW", "HWC")
 
 _ACTION = {
     "type": "ContinuousAction",
@@ -87,6 +91,7 @@ _OBSERVATION = {
     "type": "PixelsAux",
     "width": 200,
     "height": 110,
+    "layout": "CHW",
     "scaling": None,  # None: the env's "scaling"
     "speed_scale": 30.0,
 }
@@ -103,16 +108,22 @@ _COMMON = {
 
 
 class PixelsAuxObservation(ObservationType):
-    """``{"pixels": uint8 [H, W, 3], "aux": float32 [6], "ego": float32 [8]}`` of the ego.
+    """``{"pixels": uint8 [3, H, W], "aux": float32 [6], "ego": float32 [8]}`` of the ego.
 
     The frame comes from this observation's own offscreen viewer (highway-env's
     ``GrayscaleObservation`` without the grey conversion), centred on the ego. ``aux`` holds the
     actions the env actually applied (``action_type.last_action``, clipped to [-1, 1]), so it is
     right under manual control too.
 
+    Channels first is the default because it is also the cheaper copy: pygame's pixel array is
+    ``[W, H, 3]``, and copying it out as a contiguous ``[3, H, W]`` frame takes about a fifth
+    of the time of a contiguous ``[H, W, 3]`` one (110x200: 31 against 158 us in
+    ``bench/driving.py``).
+
     Args:
         env: the highway-env env.
         width, height: frame size in pixels.
+        layout: ``"CHW"`` (``pixels`` ``[3, H, W]``) or ``"HWC"`` (``[H, W, 3]``).
         scaling: pixels per metre (``None``: the env's ``scaling``).
         centering_position: where the ego sits in the frame, as fractions (``None``: the env's).
         speed_scale: ``aux[0]`` is speed / this [m/s].
@@ -124,6 +135,7 @@ class PixelsAuxObservation(ObservationType):
         *,
         width: int = 200,
         height: int = 110,
+        layout: str = "CHW",
         scaling: float | None = None,
         centering_position: list[float] | None = None,
         speed_scale: float = 30.0,
@@ -134,9 +146,15 @@ class PixelsAuxObservation(ObservationType):
             raise ValueError(
                 f"PixelsAuxObservation: width and height must be >= 8, got {width}x{height}"
             )
+        if layout not in PIXEL_LAYOUTS:
+            raise ValueError(
+                f"PixelsAuxObservation: config['observation']['layout'] must be one of "
+                f"{PIXEL_LAYOUTS}, got {layout!r}"
+            )
         if speed_scale <= 0:
             raise ValueError(f"PixelsAuxObservation: speed_scale must be > 0, got {speed_scale}")
         self.width, self.height, self.speed_scale = int(width), int(height), float(speed_scale)
+        self.layout = layout
         viewer_config = env.config.copy()
         viewer_config.update(
             offscreen_rendering=True,
@@ -150,9 +168,11 @@ class PixelsAuxObservation(ObservationType):
         self._seen_steps = -1
 
     def space(self) -> gym.spaces.Dict:
+        shape = (self.height, self.width)
+        shape = (3, *shape) if self.layout == "CHW" else (*shape, 3)
         return gym.spaces.Dict(
             {
-                "pixels": gym.spaces.Box(0, 255, (self.height, self.width, 3), np.uint8),
+                "pixels": gym.spaces.Box(0, 255, shape, np.uint8),
                 "aux": gym.spaces.Box(-np.inf, np.inf, (AUX_DIM,), np.float32),
                 "ego": gym.spaces.Box(-np.inf, np.inf, (EGO_DIM,), np.float32),
             }
@@ -168,7 +188,10 @@ class PixelsAuxObservation(ObservationType):
         self._seen_steps = env.steps
         self.viewer.observer_vehicle = vehicle
         self.viewer.display()
-        pixels = np.ascontiguousarray(self.viewer.get_image()[..., :3], dtype=np.uint8)
+        image = self.viewer.get_image()[..., :3]  # [H, W, 3], a view of pygame's [W, H, 3]
+        if self.layout == "CHW":
+            image = image.transpose(2, 0, 1)
+        pixels = np.ascontiguousarray(image, dtype=np.uint8)
         aux = np.concatenate(
             [
                 [vehicle.speed / self.speed_scale],
@@ -258,7 +281,7 @@ class PassEnv(_DrivingMixin, HighwayEnv):
         >>> env = PassEnv(config={"observation": {"width": 64, "height": 32}})
         >>> obs, _ = env.reset(seed=1)
         >>> obs["pixels"].shape, round(float(obs["ego"][-2]), 1) > 20  # lead ahead
-        ((32, 64, 3), True)
+        ((3, 32, 64), True)
     """
 
     @classmethod
@@ -316,7 +339,7 @@ class TurnEnv(_DrivingMixin, RacetrackEnv):
         >>> env = TurnEnv(config={"observation": {"width": 64, "height": 32}})
         >>> obs, _ = env.reset(seed=0)
         >>> obs["pixels"].shape, int(obs["ego"][4]) in (0, 1)
-        ((32, 64, 3), True)
+        ((3, 32, 64), True)
     """
 
     @classmethod

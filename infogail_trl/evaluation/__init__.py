@@ -7,11 +7,17 @@ matching, as the paper's Table 1 does. One job per module:
 - :mod:`~infogail_trl.evaluation.matching`: :func:`posterior_accuracy` (Q's code on expert
   pairs against the true modes) and :func:`code_mode_metrics` (modes reproduced, code
   consistency from the mode each rollout followed).
+- :mod:`~infogail_trl.evaluation.mode_classifiers`: the paper's Table 1 (chance, K-means, PCA,
+  InfoGAIL's Q, SVM, CNN on single (frame, aux, action) pairs, :func:`mode_classifier_table`)
+  and the held-out split by demonstration (:func:`split_demos`).
 - :mod:`~infogail_trl.evaluation.rollouts`: :func:`rollout_codes`, rollouts with fixed codes.
 - :mod:`~infogail_trl.evaluation.evaluate`: :func:`evaluate_codes`, both of the above with a
   task's mode metrics, as one JSON-serialisable dict.
 - :mod:`~infogail_trl.evaluation.figures`: :func:`plot_trajectories`,
   :func:`trajectory_figure`, :func:`compare_figure` (PNG, no pyplot).
+- :mod:`~infogail_trl.evaluation.driving`: the driving figures (the paper's Figures 3-4):
+  :func:`driving_trajectory_figure`, :func:`training_progress_figure`,
+  :func:`interpolated_code_figure`, :func:`driving_compare_figure`, :func:`frame_strip_figure`.
 - :mod:`~infogail_trl.evaluation.report`: :func:`write_report` (``report.md``,
   ``metrics.json``).
 - :mod:`~infogail_trl.evaluation.circles`: the circles task's metrics (:func:`fit_circle`,
@@ -25,6 +31,18 @@ from infogail_trl.evaluation.circles import (
     evaluate_circles,
     fit_circle,
     trajectory_positions,
+)
+from infogail_trl.evaluation.driving import (
+    LaneLine,
+    driving_compare_figure,
+    driving_trajectory_figure,
+    frame_strip_figure,
+    interpolated_code_figure,
+    road_lines,
+    scenario_road_lines,
+    straight_road_lines,
+    strip_frames,
+    training_progress_figure,
 )
 from infogail_trl.evaluation.evaluate import ModeMetrics, evaluate_codes
 from infogail_trl.evaluation.figures import (
@@ -40,14 +58,35 @@ from infogail_trl.evaluation.matching import (
     match_codes,
     posterior_accuracy,
 )
+from infogail_trl.evaluation.mode_classifiers import (
+    METHODS,
+    PAPER_TABLE1_PASS,
+    FittedClassifier,
+    PairFeatures,
+    SmallCNN,
+    fit_cnn,
+    fit_kmeans,
+    fit_pca_clusters,
+    fit_svm,
+    heldout_accuracy,
+    mode_classifier_markdown,
+    mode_classifier_table,
+    split_by_demonstration,
+    split_demos,
+)
 from infogail_trl.evaluation.report import REQUIRED_METRICS, write_report
 from infogail_trl.evaluation.rollouts import find_latent, rollout_codes
 
 __all__ = [
     "DEGENERATE_RADIUS",
+    "METHODS",
+    "PAPER_TABLE1_PASS",
     "REQUIRED_METRICS",
     "CodePredictor",
+    "FittedClassifier",
     "ModeMetrics",
+    "PairFeatures",
+    "SmallCNN",
     "circle_mode_metrics",
     "code_mode_metrics",
     "compare_figure",
@@ -55,13 +94,33 @@ __all__ = [
     "evaluate_codes",
     "find_latent",
     "fit_circle",
+    "fit_cnn",
+    "fit_kmeans",
+    "fit_pca_clusters",
+    "fit_svm",
+    "heldout_accuracy",
     "match_codes",
+    "mode_classifier_markdown",
+    "mode_classifier_table",
     "new_figure",
     "plot_trajectories",
     "posterior_accuracy",
     "rollout_codes",
     "save_figure",
+    "split_by_demonstration",
+    "split_demos",
     "trajectory_figure",
     "trajectory_positions",
     "write_report",
+    # driving figures
+    "LaneLine",
+    "driving_compare_figure",
+    "driving_trajectory_figure",
+    "frame_strip_figure",
+    "interpolated_code_figure",
+    "road_lines",
+    "scenario_road_lines",
+    "straight_road_lines",
+    "strip_frames",
+    "training_progress_figure",
 ]

@@ -1,15 +1,20 @@
 """Builders of the four networks: policy pi(a|s,c), critic D(s,a), posterior Q(c|s,a), V(s,c)."""
 
 from infogail_trl.modules.critic import make_critic
-from infogail_trl.modules.networks import StateBody
-from infogail_trl.modules.policy import GaussianPolicyNet, make_policy
+from infogail_trl.modules.networks import LAYOUTS, AdditiveCodeBody, Body, StateBody, conv_trunk
+from infogail_trl.modules.policy import GaussianPolicyNet, init_head_, make_policy
 from infogail_trl.modules.posterior import Posterior, make_posterior
 from infogail_trl.modules.value import make_value
 
 __all__ = [
+    "LAYOUTS",
+    "AdditiveCodeBody",
+    "Body",
     "GaussianPolicyNet",
     "Posterior",
     "StateBody",
+    "conv_trunk",
+    "init_head_",
     "make_critic",
     "make_policy",
     "make_posterior",

@@ -1,23 +1,48 @@
 """Network bodies shared by the policy, critic, posterior and value builders.
 
 A body reads a state (a vector, or an image / feature map with an optional aux vector, the
-paper's layout) plus extra vectors (the code c, the action a), and maps them to an output.
+paper's layout) plus extra vectors (the code c, the action a), and maps them to an output. Two
+layouts (:data:`LAYOUTS`):
+
+- ``"concat"`` (:class:`StateBody`): every extra vector is concatenated after the conv trunk;
+- ``"additive"`` (:class:`AdditiveCodeBody`): the authors' policy, where the last extra vector
+  (the code) goes through a dense layer of its own whose output is *added* to the last hidden
+  layer's pre-activation.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 
 import torch
 from tensordict.utils import NestedKey
 from torch import nn
 
-__all__ = ["ACTIVATIONS", "StateBody", "activation_class", "scale_uint8"]
+__all__ = [
+    "ACTIVATIONS",
+    "LAYOUTS",
+    "AdditiveCodeBody",
+    "Body",
+    "StateBody",
+    "activation_class",
+    "body_class",
+    "conv_trunk",
+    "scale_uint8",
+]
 
-ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU, "elu": nn.ELU}
+ACTIVATIONS = {
+    "tanh": nn.Tanh,
+    "relu": nn.ReLU,
+    # torch's default negative slope, 0.01
+    "leaky_relu": nn.LeakyReLU,
+    # Keras' default negative slope, 0.3: the authors' LeakyReLU() (Keras 1.2)
+    "leaky_relu_0.3": partial(nn.LeakyReLU, 0.3),
+    "elu": nn.ELU,
+}
 
 
-def activation_class(name: str) -> type[nn.Module]:
+def activation_class(name: str) -> Callable[[], nn.Module]:
     """The activation module named ``name`` (one of :data:`ACTIVATIONS`)."""
     try:
         return ACTIVATIONS[name]
@@ -39,7 +64,110 @@ def scale_uint8(image: torch.Tensor) -> torch.Tensor:
     return (image.float() - 128.0) / 128.0
 
 
-class StateBody(nn.Module):
+def conv_trunk(
+    state_shape: Sequence[int],
+    *,
+    conv_channels: Sequence[int] = (32, 64, 128),
+    conv_strides: Sequence[int] = (2, 2, 2),
+    kernel_size: int = 3,
+    activation: str = "tanh",
+) -> tuple[nn.Module, int]:
+    """The trunk of a state and the size of its flat output.
+
+    ``(C, H, W)`` states: unpadded ``kernel_size`` convolutions, each followed by the activation,
+    then a flatten; ``(d,)`` states: ``nn.Identity`` (size ``d``).
+
+    Example:
+        >>> from infogail_trl.modules.networks import conv_trunk
+        >>> conv_trunk((1024, 7, 13), conv_channels=(256, 256), conv_strides=(1, 2))[1]
+        2560
+        >>> conv_trunk((10,))
+        (Identity(), 10)
+    """
+    state_shape = tuple(int(s) for s in state_shape)
+    if len(state_shape) not in (1, 3):
+        raise ValueError(f"conv_trunk: state_shape must be (d,) or (C, H, W), got {state_shape}")
+    if len(conv_channels) != len(conv_strides):
+        raise ValueError(
+            f"conv_trunk: conv_channels {tuple(conv_channels)} and conv_strides "
+            f"{tuple(conv_strides)} must have the same length"
+        )
+    if len(state_shape) == 1:
+        return nn.Identity(), state_shape[0]
+    act = activation_class(activation)
+    layers: list[nn.Module] = []
+    channels, (height, width) = state_shape[0], state_shape[1:]
+    for c, s in zip(conv_channels, conv_strides, strict=True):
+        layers += [nn.Conv2d(channels, int(c), kernel_size, stride=int(s)), act()]
+        channels = int(c)
+        height, width = (height - kernel_size) // s + 1, (width - kernel_size) // s + 1
+        if height < 1 or width < 1:
+            raise ValueError(
+                f"conv_trunk: a state of shape {state_shape} is too small for the convolutions "
+                f"(channels {tuple(conv_channels)}, strides {tuple(conv_strides)}, kernel "
+                f"{kernel_size})"
+            )
+    layers.append(nn.Flatten())
+    return nn.Sequential(*layers), channels * height * width
+
+
+def _mlp(widths: Sequence[int], act: type[nn.Module]) -> list[nn.Module]:
+    """``Linear, act`` for each consecutive pair of ``widths``."""
+    layers: list[nn.Module] = []
+    for a, b in zip(widths[:-1], widths[1:], strict=True):
+        layers += [nn.Linear(a, b), act()]
+    return layers
+
+
+class Body(nn.Module):
+    """The input side shared by the bodies: shape checks, uint8 scaling, the conv trunk.
+
+    Subclasses build ``self.trunk`` (:func:`conv_trunk`) and implement ``forward(state,
+    *vectors)`` with :meth:`encode`.
+    """
+
+    state_shape: tuple[int, ...]
+    extra_dims: tuple[int, ...]
+    out_dim: int
+    trunk: nn.Module
+
+    def _setup(self, state_shape: Sequence[int], extra_dims: Sequence[int], out_dim: int) -> None:
+        state_shape = tuple(int(s) for s in state_shape)
+        name = type(self).__name__
+        if len(state_shape) not in (1, 3):
+            raise ValueError(f"{name}: state_shape must be (d,) or (C, H, W), got {state_shape}")
+        self.state_shape = state_shape
+        self.extra_dims = tuple(int(d) for d in extra_dims)
+        self.out_dim = int(out_dim)
+
+    def encode(
+        self, state: torch.Tensor, vectors: Sequence[torch.Tensor]
+    ) -> tuple[torch.Size, torch.Tensor, list[torch.Tensor]]:
+        """``(leading dims, trunk(state) [n, t], vectors as [n, d])`` after checking shapes."""
+        name = type(self).__name__
+        nd = len(self.state_shape)
+        if tuple(state.shape[-nd:]) != self.state_shape:
+            raise ValueError(
+                f"{name}: expected a state of shape [..., "
+                f"{', '.join(map(str, self.state_shape))}], got {tuple(state.shape)}"
+            )
+        if len(vectors) != len(self.extra_dims):
+            raise ValueError(
+                f"{name}: expected {len(self.extra_dims)} extra inputs, got {len(vectors)}"
+            )
+        for i, (v, d) in enumerate(zip(vectors, self.extra_dims, strict=True)):
+            if v.shape[-1] != d:
+                raise ValueError(
+                    f"{name}: extra input {i} must end in dim {d}, got {tuple(v.shape)}"
+                )
+        lead = state.shape[:-nd]
+        if state.dtype == torch.uint8:
+            state = scale_uint8(state)
+        h = self.trunk(state.reshape(-1, *self.state_shape).float())
+        return lead, h, [v.reshape(-1, v.shape[-1]).to(h.dtype) for v in vectors]
+
+
+class StateBody(Body):
     """``f(state, *vectors)``: an optional conv trunk for image states, then an MLP.
 
     Args:
@@ -74,57 +202,117 @@ class StateBody(nn.Module):
         activation: str = "tanh",
     ) -> None:
         super().__init__()
-        state_shape = tuple(int(s) for s in state_shape)
-        if len(state_shape) not in (1, 3):
-            raise ValueError(f"StateBody: state_shape must be (d,) or (C, H, W), got {state_shape}")
+        self._setup(state_shape, extra_dims, out_dim)
         if len(conv_channels) != len(conv_strides):
             raise ValueError("StateBody: conv_channels and conv_strides must have the same length")
         act = activation_class(activation)
-        self.state_shape = state_shape
-        self.extra_dims = tuple(int(d) for d in extra_dims)
-        if len(state_shape) == 3:
-            layers: list[nn.Module] = []
-            channels = state_shape[0]
-            for c, s in zip(conv_channels, conv_strides, strict=True):
-                layers += [nn.Conv2d(channels, c, kernel_size, stride=s), act()]
-                channels = c
-            layers.append(nn.Flatten())
-            self.trunk = nn.Sequential(*layers)
-            with torch.no_grad():
-                trunk_dim = self.trunk(torch.zeros(1, *state_shape)).shape[-1]
-        else:
-            self.trunk = nn.Identity()
-            trunk_dim = state_shape[0]
+        self.trunk, trunk_dim = conv_trunk(
+            self.state_shape,
+            conv_channels=conv_channels,
+            conv_strides=conv_strides,
+            kernel_size=kernel_size,
+            activation=activation,
+        )
         widths = [trunk_dim + sum(self.extra_dims), *hidden]
-        mlp: list[nn.Module] = []
-        for a, b in zip(widths[:-1], widths[1:], strict=True):
-            mlp += [nn.Linear(a, b), act()]
-        mlp.append(nn.Linear(widths[-1], out_dim))
-        self.mlp = nn.Sequential(*mlp)
-        self.out_dim = int(out_dim)
+        self.mlp = nn.Sequential(*_mlp(widths, act), nn.Linear(widths[-1], self.out_dim))
+
+    @property
+    def head(self) -> nn.Linear:
+        """The output layer."""
+        return self.mlp[-1]
 
     def forward(self, state: torch.Tensor, *vectors: torch.Tensor) -> torch.Tensor:
-        nd = len(self.state_shape)
-        if tuple(state.shape[-nd:]) != self.state_shape:
+        lead, h, vectors = self.encode(state, vectors)
+        return self.mlp(torch.cat([h, *vectors], dim=-1)).reshape(*lead, self.out_dim)
+
+
+class AdditiveCodeBody(Body):
+    """``f(state, *vectors, code)``: the authors' policy layout, the code *added* in.
+
+    The conv trunk's output is concatenated with the vectors before the code (e.g. aux) and
+    goes through the dense layers ``hidden``; the last of them has no activation of its own:
+    the code goes through its own dense layer of the same width, the two are summed, then the
+    activation and the output layer follow. In the authors' code (``create_generator``): conv
+    256 3x3, conv 256 3x3 stride 2, flatten, concat aux, dense 256, dense 128, + dense 128 of
+    the code, LeakyReLU, action heads.
+
+    Args:
+        state_shape: ``(d,)`` for a vector state; ``(C, H, W)`` for an image or feature map.
+        extra_dims: sizes of the extra vectors; the **last** one is the code (added), the others
+            are concatenated after the trunk.
+        out_dim: output size.
+        hidden: dense widths (at least one); the code is added to the last.
+        conv_channels, conv_strides, kernel_size: the conv trunk (image states only).
+        activation: name in :data:`ACTIVATIONS`.
+
+    Example:
+        >>> import torch
+        >>> from infogail_trl.modules.networks import AdditiveCodeBody
+        >>> body = AdditiveCodeBody(state_shape=(64, 7, 13), extra_dims=(6, 2), out_dim=2,
+        ...                         conv_channels=(8, 8), conv_strides=(1, 2))
+        >>> body(torch.zeros(4, 64, 7, 13), torch.zeros(4, 6), torch.eye(2)[[0, 1, 0, 1]]).shape
+        torch.Size([4, 2])
+    """
+
+    def __init__(
+        self,
+        *,
+        state_shape: Sequence[int],
+        extra_dims: Sequence[int],
+        out_dim: int,
+        hidden: Sequence[int] = (256, 128),
+        conv_channels: Sequence[int] = (256, 256),
+        conv_strides: Sequence[int] = (1, 2),
+        kernel_size: int = 3,
+        activation: str = "leaky_relu",
+    ) -> None:
+        super().__init__()
+        self._setup(state_shape, extra_dims, out_dim)
+        if not self.extra_dims:
             raise ValueError(
-                f"StateBody: expected a state of shape [..., "
-                f"{', '.join(map(str, self.state_shape))}], got {tuple(state.shape)}"
+                "AdditiveCodeBody: needs at least one extra input (the code, added in last)"
             )
-        if len(vectors) != len(self.extra_dims):
-            raise ValueError(
-                f"StateBody: expected {len(self.extra_dims)} extra inputs, got {len(vectors)}"
-            )
-        for i, (v, d) in enumerate(zip(vectors, self.extra_dims, strict=True)):
-            if v.shape[-1] != d:
-                raise ValueError(
-                    f"StateBody: extra input {i} must end in dim {d}, got {tuple(v.shape)}"
-                )
-        lead = state.shape[:-nd]
-        if state.dtype == torch.uint8:
-            state = scale_uint8(state)
-        h = self.trunk(state.reshape(-1, *self.state_shape).float())
-        h = torch.cat([h, *(v.reshape(-1, v.shape[-1]).to(h.dtype) for v in vectors)], dim=-1)
-        return self.mlp(h).reshape(*lead, self.out_dim)
+        if len(hidden) < 1:
+            raise ValueError("AdditiveCodeBody: hidden needs at least one width (the code's)")
+        act = activation_class(activation)
+        self.trunk, trunk_dim = conv_trunk(
+            self.state_shape,
+            conv_channels=conv_channels,
+            conv_strides=conv_strides,
+            kernel_size=kernel_size,
+            activation=activation,
+        )
+        widths = [trunk_dim + sum(self.extra_dims[:-1]), *(int(w) for w in hidden)]
+        # the last dense layer is linear: the code's dense layer is added before its activation
+        self.mlp = nn.Sequential(*_mlp(widths[:-1], act), nn.Linear(widths[-2], widths[-1]))
+        self.code = nn.Linear(self.extra_dims[-1], widths[-1])
+        self.activation = act()
+        self.head = nn.Linear(widths[-1], self.out_dim)
+
+    def forward(self, state: torch.Tensor, *vectors: torch.Tensor) -> torch.Tensor:
+        lead, h, vectors = self.encode(state, vectors)
+        *concatenated, code = vectors
+        h = self.mlp(torch.cat([h, *concatenated], dim=-1)) + self.code(code)
+        return self.head(self.activation(h)).reshape(*lead, self.out_dim)
+
+
+#: The body layouts by name: ``"concat"`` (everything concatenated) and ``"additive"`` (the
+#: authors' policy: the code added in through its own dense layer).
+LAYOUTS: dict[str, type[Body]] = {"concat": StateBody, "additive": AdditiveCodeBody}
+
+
+def body_class(layout: str) -> type[Body]:
+    """The body class of ``layout`` (one of :data:`LAYOUTS`).
+
+    Example:
+        >>> from infogail_trl.modules.networks import body_class
+        >>> body_class("additive").__name__
+        'AdditiveCodeBody'
+    """
+    try:
+        return LAYOUTS[layout]
+    except KeyError:
+        raise ValueError(f"unknown layout {layout!r}; expected one of {sorted(LAYOUTS)}") from None
 
 
 def state_body(
@@ -137,12 +325,14 @@ def state_body(
     input_key: NestedKey,
     input_dim: int,
     out_dim: int,
+    layout: str = "concat",
     **body_kwargs,
-) -> tuple[StateBody, list[NestedKey]]:
+) -> tuple[Body, list[NestedKey]]:
     """The body of ``f(s, [aux], x)`` and its in_keys, shared by the four network builders.
 
     ``s`` is a vector (``observation_dim``) or an image / feature map (``observation_shape``);
-    ``x`` is the code (policy, value) or the action (critic, posterior).
+    ``x`` is the code (policy, value) or the action (critic, posterior), the last input (the
+    one added in with ``layout="additive"``).
     """
     if (observation_dim is None) == (observation_shape is None):
         raise ValueError("give exactly one of observation_dim (vector) or observation_shape")
@@ -151,7 +341,7 @@ def state_body(
         if observation_dim is not None
         else tuple(int(s) for s in observation_shape)
     )
-    body = StateBody(
+    body = body_class(layout)(
         state_shape=state_shape,
         extra_dims=([aux_dim] if aux_dim else []) + [input_dim],
         out_dim=out_dim,

@@ -11,23 +11,32 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import IndependentNormal, TanhNormal
 
-from infogail_trl.modules.networks import StateBody, state_body
+from infogail_trl.modules.networks import Body, state_body
 
-__all__ = ["GaussianPolicyNet", "make_policy"]
+__all__ = ["GaussianPolicyNet", "init_head_", "make_policy"]
 
 
 class GaussianPolicyNet(nn.Module):
     """``(state, [aux], code) -> (loc, scale)`` with a state-independent std.
 
+    ``body`` is any :class:`~infogail_trl.modules.networks.Body` (``StateBody``,
+    ``AdditiveCodeBody``) whose output size is the action's.
+
     ``learn_std=False`` keeps the std fixed at ``exp(log_std)`` (the paper: H(pi) is constant).
     """
 
     def __init__(
-        self, body: StateBody, *, action_dim: int, log_std: float | Sequence[float], learn_std: bool
+        self, body: Body, *, action_dim: int, log_std: float | Sequence[float], learn_std: bool
     ) -> None:
         super().__init__()
         self.body = body
-        log_std = torch.as_tensor(log_std, dtype=torch.float32).expand(action_dim).clone()
+        log_std = torch.as_tensor(log_std, dtype=torch.float32)
+        if log_std.numel() not in (1, action_dim) or log_std.ndim > 1:
+            raise ValueError(
+                f"GaussianPolicyNet: log_std must be one number or one per action "
+                f"({action_dim}), got {log_std.tolist()}"
+            )
+        log_std = log_std.reshape(-1).expand(action_dim).clone()
         if learn_std:
             self.log_std = nn.Parameter(log_std)
         else:
@@ -36,6 +45,28 @@ class GaussianPolicyNet(nn.Module):
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc = self.body(*inputs)
         return loc, self.log_std.exp().expand_as(loc)
+
+
+def init_head_(body: Body, *, std: float) -> Body:
+    """Draws the output layer's weights of ``body`` from ``N(0, std^2)``, zeroes its biases.
+
+    Example:
+        >>> from infogail_trl.modules.networks import StateBody
+        >>> body = init_head_(StateBody(state_shape=(4,), out_dim=2), std=0.0)
+        >>> int(body.head.weight.count_nonzero()), int(body.head.bias.count_nonzero())
+        (0, 0)
+    """
+    head = getattr(body, "head", None)
+    if not isinstance(head, nn.Linear):
+        raise TypeError(
+            f"init_head_: {type(body).__name__} has no linear output layer `head` to initialise"
+        )
+    if std < 0:
+        raise ValueError(f"init_head_: std must be >= 0, got {std}")
+    with torch.no_grad():
+        nn.init.normal_(head.weight, std=float(std))
+        nn.init.zeros_(head.bias)
+    return body
 
 
 def make_policy(
@@ -57,12 +88,20 @@ def make_policy(
     high: float = 1.0,
     conv_channels: Sequence[int] = (256, 256),
     conv_strides: Sequence[int] = (1, 2),
+    layout: str = "concat",
+    head_init_std: float | None = None,
 ) -> ProbabilisticActor:
     """Build pi(a | s, c) as a torchrl ``ProbabilisticActor`` writing loc, scale, action, log-prob.
 
     Vector states: ``observation_dim``; image or feature-map states: ``observation_shape``
     ``(C, H, W)`` with an optional ``aux_dim`` vector (the authors' conv 256-256 layout).
-    ``bounded=True`` squashes actions into ``[low, high]`` with a TanhNormal.
+    ``bounded=True`` squashes actions into ``[low, high]`` with a TanhNormal. ``log_std``: one
+    number, or one per action. ``layout``: ``"concat"`` (the code concatenated with the state's
+    features, :class:`~infogail_trl.modules.networks.StateBody`) or ``"additive"`` (the authors'
+    policy: the code through its own dense layer added to the last hidden layer,
+    :class:`~infogail_trl.modules.networks.AdditiveCodeBody`). ``head_init_std``: draw the output
+    layer's weights from ``N(0, head_init_std^2)`` with zero biases (the authors: ``1e-4``, so
+    the first actions are the squashed zero); ``None`` keeps torch's default initialisation.
 
     Example:
         >>> import torch
@@ -87,7 +126,10 @@ def make_policy(
         activation=activation,
         conv_channels=conv_channels,
         conv_strides=conv_strides,
+        layout=layout,
     )
+    if head_init_std is not None:
+        init_head_(body, std=head_init_std)
     net = TensorDictModule(
         GaussianPolicyNet(body, action_dim=action_dim, log_std=log_std, learn_std=learn_std),
         in_keys=in_keys,

@@ -17,7 +17,7 @@ from tensordict import TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from infogail_trl.modules.networks import StateBody, state_body
+from infogail_trl.modules.networks import Body, state_body
 
 __all__ = [
     "InputKeyError",
@@ -45,7 +45,7 @@ class Posterior(TensorDictModuleBase):
 
     def __init__(
         self,
-        body: StateBody,
+        body: Body,
         *,
         in_keys: Sequence[NestedKey],
         latent_dim: int,

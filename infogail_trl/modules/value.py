@@ -26,8 +26,13 @@ def make_value(
     activation: str = "tanh",
     conv_channels: Sequence[int] = (256, 256),
     conv_strides: Sequence[int] = (1, 2),
+    layout: str = "concat",
 ) -> TensorDictModule:
     """Build V(s, c) as a torchrl ``ValueOperator`` writing ``state_value``.
+
+    ``layout``: ``"concat"`` (the code concatenated, as the authors' baseline) or ``"additive"``
+    (the code added in through its own dense layer, as the authors' policy); see
+    :func:`~infogail_trl.modules.make_policy`.
 
     Example:
         >>> import torch
@@ -51,5 +56,6 @@ def make_value(
         activation=activation,
         conv_channels=conv_channels,
         conv_strides=conv_strides,
+        layout=layout,
     )
     return ValueOperator(body, in_keys=in_keys)

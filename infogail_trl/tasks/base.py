@@ -246,6 +246,31 @@ class Task(abc.ABC):
         path = self.ensure_demos(self.demo_path(data_root=data_root))
         return load_demos(path, keys=self.demo_keys())
 
+    @property
+    def heldout_share(self) -> float:
+        """Share of each mode's demonstrations held out of training (``demos.heldout_share``)."""
+        share = float((self.config.get("demos") or {}).get("heldout_share", 0.0))
+        if not 0.0 <= share < 1.0:
+            raise ValueError(
+                f"{type(self).__name__}: env.demos.heldout_share must be in [0, 1), got {share}"
+            )
+        return share
+
+    def split_demos(self, demos: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """``(train, heldout)``: whole demonstrations of each mode held out for evaluation.
+
+        ``demos.heldout_share`` of each mode's demonstrations (by episode, seeded with
+        ``demos.split_seed``) form the held-out split, on which the posterior is scored; with a
+        share of 0 (the default) both are all the demonstrations.
+        """
+        share = self.heldout_share
+        if share == 0.0:
+            return demos, demos
+        from infogail_trl.evaluation.mode_classifiers import split_demos
+
+        seed = int((self.config.get("demos") or {}).get("split_seed", 0))
+        return split_demos(demos, heldout_share=share, seed=seed)
+
     # ------------------------------------------------------------------ evaluation
     @abc.abstractmethod
     def mode_metrics(

@@ -3,10 +3,11 @@
 A task is this module plus ``configs/env/<scenario>.yaml`` (``task:
 infogail_trl.tasks.driving:PassTask``, ``TurnTask``, ``TrafficTask``). Its env is
 :func:`make_driving_env`: torchrl's ``GymEnv`` of the scenario's gymnasium id
-(:mod:`infogail_trl.envs.driving`) with :func:`driving_transforms`: the frame ``pixels`` to
-``uint8 [3, H, W]`` and the critic/posterior's ``pixels_small`` (``uint8 [3, 50, 50]``) made from
-the same frame by torchrl's ``Resize``. Keys: ``pixels``, ``pixels_small``, ``aux`` (speed, the two
-previous actions, crash flag), ``ego`` (evaluation only), ``action`` ``[acc, steer]``.
+(:mod:`infogail_trl.envs.driving`, whose frame ``pixels`` is ``uint8 [3, H, W]``) with
+:func:`driving_transforms`: the critic/posterior's ``pixels_small`` (``uint8 [3, 50, 50]``) made
+from the same frame by :class:`FrameResize` (torchrl's ``Resize``, in uint8). Keys: ``pixels``,
+``pixels_small``, ``aux`` (speed, the two previous actions, crash flag), ``ego`` (evaluation
+only), ``action`` ``[acc, steer]``.
 
 Episodes end early on a crash or off the road (:attr:`DrivingTask.can_terminate`): train with
 ``trainer.termination=survival_offset`` and ``trainer.critic_reward_offset > 0``, so that every
@@ -28,7 +29,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any, ClassVar
@@ -38,16 +39,24 @@ from tensordict import TensorDictBase
 from torchrl.envs import (
     Compose,
     EnvBase,
-    PermuteTransform,
     Resize,
     SerialEnv,
     Transform,
     TransformedEnv,
 )
 from torchrl.envs.libs.gym import GymEnv
+from torchvision.transforms.v2.functional import resize_image
 
 from infogail_trl.data import DemoWriter, Recorder, RecorderOption, register_recorder
+from infogail_trl.data.feature_cache import cached_features
 from infogail_trl.envs.driving import AUX_DIM, EGO_FIELDS, GYM_IDS, register_driving_envs
+from infogail_trl.evaluation.driving import (
+    driving_compare_figure,
+    driving_trajectory_figure,
+    frame_strip_figure,
+    scenario_road_lines,
+    strip_frames,
+)
 from infogail_trl.evaluation.matching import code_mode_metrics
 from infogail_trl.experts.driving import (
     episode_seeds,
@@ -56,9 +65,11 @@ from infogail_trl.experts.driving import (
     turn_lane,
 )
 from infogail_trl.tasks.base import Task, TaskInputs
+from infogail_trl.transforms.resnet_features import ResNetFeatures
 
 __all__ = [
     "DrivingTask",
+    "FrameResize",
     "PassTask",
     "TrafficTask",
     "TurnTask",
@@ -71,13 +82,38 @@ __all__ = [
 #: Steps per second of every scenario (policy and simulation frequency).
 FREQUENCY = 10
 _STORED_KEYS = ("pixels", "pixels_small", "aux", "ego", "action")
+_FEATURE_OPTIONS = {"arch", "layer", "weights", "resize", "crop", "batch_size", "seed"}
+
+
+class FrameResize(Resize):
+    """torchrl's ``Resize`` (bilinear, antialiased) that keeps uint8 frames in uint8.
+
+    torchrl's ``Resize`` calls torchvision's v1 ``resize``, which turns a uint8 frame into
+    float32, resizes, rounds and casts back; torchvision's v2 ``resize_image`` runs torch's
+    native uint8 antialiased kernel instead (a 110x200 frame to 50x50: about 2-3x faster here;
+    values within 1 of the float path's). ``w`` is the width and ``h`` the height of the
+    output. Float frames go through the same function (no cast).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = FrameResize(50, 50, in_keys=["pixels"], out_keys=["pixels_small"])
+        >>> td = t(TensorDict(pixels=torch.zeros(3, 110, 200, dtype=torch.uint8)))
+        >>> td["pixels_small"].shape, td["pixels_small"].dtype
+        (torch.Size([3, 50, 50]), torch.uint8)
+    """
+
+    def _apply_transform(self, observation: torch.Tensor) -> torch.Tensor:
+        return resize_image(
+            observation, [self.h, self.w], interpolation=self.interpolation, antialias=True
+        )
 
 
 def driving_transforms(*, small_size: int = 50) -> Compose:
-    """``pixels`` ``[H, W, 3]`` -> ``[3, H, W]``, and ``pixels_small`` ``[3, s, s]`` from it.
+    """``pixels_small`` ``uint8 [3, s, s]`` from the frame ``pixels`` ``uint8 [3, H, W]``.
 
     Example:
-        >>> driving_transforms(small_size=50)[1].out_keys
+        >>> driving_transforms(small_size=50)[0].out_keys
         ['pixels_small']
     """
     return Compose(*_transform_list(small_size))
@@ -86,14 +122,18 @@ def driving_transforms(*, small_size: int = 50) -> Compose:
 def _transform_list(small_size: int) -> list[Transform]:
     if int(small_size) < 1:
         raise ValueError(f"driving_transforms: small_size must be >= 1, got {small_size}")
-    return [
-        PermuteTransform((-1, -3, -2), in_keys=["pixels"]),
-        Resize(int(small_size), int(small_size), in_keys=["pixels"], out_keys=["pixels_small"]),
-    ]
+    size = int(small_size)
+    return [FrameResize(size, size, in_keys=["pixels"], out_keys=["pixels_small"])]
 
 
 def _gym_env(gym_id: str, config: Mapping[str, Any], device: Any = None) -> GymEnv:
     """One scenario as torchrl's ``GymEnv`` (module level: picklable for ``ParallelEnv``)."""
+    layout = dict(config.get("observation") or {}).get("layout", "CHW")
+    if layout != "CHW":
+        raise ValueError(
+            f"driving env {gym_id}: config['observation']['layout'] must be 'CHW' here (the "
+            f"transforms, networks and demonstration files read [3, H, W] frames), got {layout!r}"
+        )
     register_driving_envs()
     return GymEnv(gym_id, config=dict(config), device=device)
 
@@ -171,12 +211,46 @@ class DrivingTask(Task):
         config["duration"] = self.horizon / FREQUENCY
         return config
 
+    # ------------------------------------------------------------------ features
+    def features_transform(self) -> ResNetFeatures | None:
+        """The frozen trunk of ``features`` (``pixels`` -> ``features``); ``None`` without one.
+
+        Config ``features``: ``arch``, ``layer``, ``weights`` (``imagenet``, a state-dict path or
+        ``null``: random init with ``seed``), ``resize`` ``[H, W]``, ``crop``, ``batch_size``;
+        ``null``: the policy reads ``pixels`` itself.
+        """
+        spec = self.config.get("features")
+        if not spec:
+            return None
+        spec = dict(spec)
+        unknown = set(spec) - _FEATURE_OPTIONS
+        if unknown:
+            raise ValueError(
+                f"{type(self).__name__}: unknown env.features options {sorted(unknown)}; "
+                f"known: {sorted(_FEATURE_OPTIONS)}"
+            )
+        for key in ("resize", "crop"):
+            if spec.get(key) is not None:
+                spec[key] = tuple(int(v) for v in spec[key])
+        return ResNetFeatures(in_keys=["pixels"], out_keys=["features"], **spec)
+
+    @property
+    def feature_shape(self) -> tuple[int, ...] | None:
+        """Shape of ``features`` per step (``None`` without a trunk), computed once."""
+        if not self.config.get("features"):
+            return None
+        if getattr(self, "_feature_shape", None) is None:
+            transform = self.features_transform()
+            self._feature_shape = tuple(transform.feature_shape(self.frame_shape))
+        return self._feature_shape
+
     @property
     def inputs(self) -> TaskInputs:
+        features = self.feature_shape
         return TaskInputs(
             action_dim=2,
-            observation_shape=self.frame_shape,
-            observation_key="pixels",
+            observation_shape=features if features is not None else self.frame_shape,
+            observation_key="features" if features is not None else "pixels",
             aux_dim=AUX_DIM,
             aux_key="aux",
             critic_observation_key="pixels_small",
@@ -186,15 +260,17 @@ class DrivingTask(Task):
     def make_base_env(
         self, *, batch_size: int, seed: int, device: torch.device | str | None = None
     ) -> EnvBase:
-        """``SerialEnv`` of ``batch_size`` ``GymEnv``s (raw ``[H, W, 3]`` frames), seeded."""
+        """``SerialEnv`` of ``batch_size`` ``GymEnv``s (``[3, H, W]`` frames), seeded."""
         make = partial(_gym_env, GYM_IDS[self.scenario], self.gym_config())
         env = SerialEnv(int(batch_size), make, device=device)
         env.set_seed(int(seed))
         return env
 
     def transforms(self) -> list[Transform]:
-        """The task's own transforms (before the latent code): :func:`driving_transforms`."""
-        return _transform_list(self.small_size)
+        """The task's own transforms (before the latent code): :func:`driving_transforms`, then
+        the frozen trunk of :meth:`features_transform` (frames of all envs in one batch)."""
+        features = self.features_transform()
+        return [*_transform_list(self.small_size), *([features] if features is not None else [])]
 
     # ------------------------------------------------------------------ demonstrations
     def recorder_config(self) -> dict[str, Any]:
@@ -221,7 +297,25 @@ class DrivingTask(Task):
         return ensure_driving_demos(path, env=self.scenario, **self.recorder_config())
 
     def demo_keys(self) -> list:
-        return [*self.inputs.keys(), "ego", "mode"]
+        """The keys read from the file: the networks' inputs (``pixels`` for ``features``),
+        ``ego`` and ``mode``."""
+        keys = [k for k in self.inputs.keys() if k != "features"]
+        if self.config.get("features"):
+            keys.insert(0, "pixels")
+        return [*keys, "ego", "mode"]
+
+    def load_demos(self, *, data_root: str | os.PathLike[str] | None = None) -> TensorDictBase:
+        """The expert's steps; with a trunk, ``features`` replace ``pixels`` (computed once per
+        file and trunk, then read from the cache next to the file: :func:`cached_features`)."""
+        from infogail_trl.data import load_demos
+
+        path = self.ensure_demos(self.demo_path(data_root=data_root))
+        demos = load_demos(path, keys=self.demo_keys())
+        features = self.features_transform()
+        if features is None:
+            return demos
+        cached = cached_features(demos, features, demo_path=path)
+        return demos.exclude("pixels").update(cached)
 
     # ------------------------------------------------------------------ evaluation
     def trajectory_mode(self, ego: torch.Tensor) -> int:
@@ -248,39 +342,97 @@ class DrivingTask(Task):
         return metrics
 
     def trajectories(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
-        return {"ego": _ego_sequence(rollout), "code_index": rollout.get("code_index")[:, 0]}
+        """Per rollout: ``ego`` ``[n, T + 1, 8]``, ``code_index``, ``length`` (rows of its first
+        episode), ``crashed``, and ``frames`` (a strip of 6 frames per code) when ``pixels``
+        are in the rollout."""
+        ego = _ego_sequence(rollout)
+        length, crashed = _episode_ends(rollout, ego.shape[1])
+        code_index = rollout.get("code_index")[:, 0].cpu()
+        kept = {"ego": ego.cpu(), "code_index": code_index, "length": length, "crashed": crashed}
+        # a strip of frames per code, when every code up to the largest was rolled out
+        if "pixels" in rollout.keys() and code_index.unique().numel() == code_index.max() + 1:
+            kept["frames"] = strip_frames(
+                rollout.get("pixels").cpu(), code_index, k=6, length=(length - 1).clamp(min=1)
+            )
+        return kept
+
+    def figure_options(self) -> dict[str, Any]:
+        """The road and panel layout of this scenario's trajectory figures."""
+        turn = self.scenario == "turn"
+        return {
+            "road": scenario_road_lines(self.scenario, config=self.gym_config()),
+            "equal_aspect": turn,
+            "panel_size": (5.0, 4.0) if turn else (7.0, 3.0),
+        }
+
+    def figures(
+        self, trajectories: Mapping[str, torch.Tensor], *, out_dir: Path, label: str
+    ) -> list[Path]:
+        out_dir = Path(out_dir)
+        paths = [
+            driving_trajectory_figure(
+                trajectories,
+                out=out_dir / "trajectories.png",
+                title=f"{label}: trajectories by code",
+                **self.figure_options(),
+            )
+        ]
+        if "frames" in trajectories:
+            paths.append(frame_strip_figure(trajectories["frames"], out=out_dir / "frames.png"))
+        return paths
+
+    def compare_figure(
+        self,
+        *,
+        expert: TensorDictBase,
+        runs: Sequence[tuple[str, Mapping[str, torch.Tensor]]],
+        out: Path,
+        expert_per_mode: int = 10,
+    ) -> Path:
+        return driving_compare_figure(
+            expert,
+            runs,
+            out=Path(out),
+            expert_per_mode=expert_per_mode,
+            **self.figure_options(),
+        )
 
 
 def _ego_sequence(rollout: TensorDictBase) -> torch.Tensor:
-    """``[n, T + 1, 8]``: the ego at each step and after the last one (``[n, T, 8]`` for demos,
-    which store no ``("next", "ego")``)."""
+    """``[n, T + 1, 8]``: the ego at the first step and after each step (``[n, T, 8]`` for
+    demos, which store no ``("next", "ego")``). After an episode ends, ``("next", "ego")`` is
+    where it ended (the next row of ``ego`` is already the reset state)."""
     ego = rollout.get("ego", None)
     if ego is None:
         raise KeyError(
             "mode_metrics: the rollout lacks 'ego' (the driving env's evaluation-only vector)"
         )
     after = rollout.get(("next", "ego"), None)
-    return ego if after is None else torch.cat([ego, after[:, -1:]], dim=1)
+    return ego if after is None else torch.cat([ego[:, :1], after], dim=1)
 
 
-def _episode_egos(rollout: TensorDictBase) -> tuple[list[torch.Tensor], list[bool]]:
-    """Per trajectory: the ego vectors up to its first end, and whether it ended alive."""
+def _episode_ends(rollout: TensorDictBase, rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per trajectory: the rows of :func:`_ego_sequence` up to its first episode's end, and
+    whether that episode terminated (crash, off-road)."""
     if rollout.batch_dims != 2:
         raise ValueError(
             f"mode_metrics: the rollout must be [n_traj, T], got batch {tuple(rollout.shape)}"
         )
-    ego = _ego_sequence(rollout)
-    never = torch.zeros(rollout.shape, dtype=torch.bool, device=ego.device)
+    never = torch.zeros(rollout.shape, dtype=torch.bool, device=rollout.device)
     # demonstrations loaded without their done flags hold whole successful episodes
     terminated = rollout.get(("next", "terminated"), never).reshape(rollout.shape)
     done = rollout.get(("next", "done"), never).reshape(rollout.shape)
-    out, alive = [], []
-    for i in range(rollout.shape[0]):
-        ends = done[i].nonzero()
-        last = int(ends[0]) if len(ends) else rollout.shape[1] - 1
-        out.append(ego[i, : last + 2].cpu())
-        alive.append(not bool(terminated[i, : last + 1].any()))
-    return out, alive
+    steps = rollout.shape[1]
+    first = torch.where(done.any(1), done.long().argmax(1), steps - 1)
+    crashed = (terminated & (torch.arange(steps, device=done.device) <= first[:, None])).any(1)
+    return (first + 2).clamp(max=rows).cpu(), crashed.cpu()
+
+
+def _episode_egos(rollout: TensorDictBase) -> tuple[list[torch.Tensor], list[bool]]:
+    """Per trajectory: the ego vectors up to its first end, and whether it ended alive."""
+    ego = _ego_sequence(rollout)
+    length, crashed = _episode_ends(rollout, ego.shape[1])
+    return [ego[i, :n].cpu() for i, n in enumerate(length.tolist())], (~crashed).tolist()
 
 
 class PassTask(DrivingTask):

@@ -136,12 +136,25 @@ def _load_state_dict_file(path: Path, model: nn.Module, kept: Sequence[str], arc
     model.load_state_dict({k: state_dict[k] for k in needed if k in state_dict}, strict=False)
 
 
-def _build_trunk(arch: str, layer: str, weights: Any) -> tuple[nn.Sequential, str]:
-    """A torchvision ResNet cut after ``layer``; returns it and a description of its weights."""
+def _build_trunk(
+    arch: str, layer: str, weights: Any, *, seed: int | None = 0
+) -> tuple[nn.Sequential, str]:
+    """A torchvision ResNet cut after ``layer``; returns it and a description of its weights.
+
+    A random initialisation draws from its own generator seeded with ``seed`` (the global RNG
+    is left as it was), so every process builds the same trunk; ``seed=None`` draws from the
+    global RNG.
+    """
     builder, weights_enum = _tv_builder(arch)
     kept = [*_STEM, *_LAYERS[: _LAYERS.index(layer) + 1]]
     if weights is None:
-        model, source = builder(weights=None), "random"
+        if seed is None:
+            model = builder(weights=None)
+        else:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(int(seed))
+                model = builder(weights=None)
+        source = "random" if seed is None else f"random(seed={int(seed)})"
     elif isinstance(weights, weights_enum) or (
         isinstance(weights, str) and (weights == "imagenet" or weights in weights_enum.__members__)
     ):
@@ -216,6 +229,9 @@ class ResNetFeatures(Transform):
             steps run without host syncs; direct calls (``t(td)``, a replay-buffer sample,
             :meth:`featurize`) check every batch. ``"always"``: every call checks.
             ``"never"``: no check.
+        seed: with ``weights=None``, the seed of the random initialisation (the same trunk in
+            every process, e.g. collector workers and the expert's cached features); ``None``
+            draws from torch's global RNG.
 
     Examples:
         >>> import torch
@@ -262,6 +278,7 @@ class ResNetFeatures(Transform):
         device: torch.device | str | None = None,
         del_keys: bool = False,
         check_range: str = "first",
+        seed: int | None = 0,
     ) -> None:
         if arch not in _ARCHS:
             raise ValueError(f"ResNetFeatures: unknown arch {arch!r}; valid choices: {_ARCHS}")
@@ -312,7 +329,7 @@ class ResNetFeatures(Transform):
         self.check_range = check_range
         # in_keys whose float frames passed the range check in an env ("first")
         self._range_checked: set[NestedKey] = set()
-        trunk, self.weights_source = _build_trunk(arch, layer, weights)
+        trunk, self.weights_source = _build_trunk(arch, layer, weights, seed=seed)
         trunk.requires_grad_(False)
         self.trunk = trunk.eval()
         self.register_buffer("loc", torch.tensor(IMAGENET_MEAN).view(3, 1, 1), persistent=False)

@@ -30,15 +30,32 @@ def test_frames_are_rendered_not_black(scenario):
         obs, *_ = env.step(np.zeros(2, np.float32))
         frames.append(obs["pixels"])
     for frame in frames:
-        assert frame.shape == (110, 200, 3) and frame.dtype == np.uint8
-        black = (frame.max(axis=-1) < 10).mean()
+        assert frame.shape == (3, 110, 200) and frame.dtype == np.uint8  # channels first
+        black = (frame.max(axis=0) < 10).mean()
         assert black < 0.01, f"{scenario}: {black:.1%} black pixels"
         assert 60 < frame.mean() < 200 and frame.std() > 5  # grey road, white lines, cars
     # the ego (yellow-green) is drawn, and the view follows it (frames differ)
-    yellow = (frames[0][..., 0] > 150) & (frames[0][..., 1] > 150) & (frames[0][..., 2] < 100)
+    yellow = (frames[0][0] > 150) & (frames[0][1] > 150) & (frames[0][2] < 100)
     assert yellow.sum() > 5
     assert np.all([f.dtype == np.uint8 for f in frames])
     env.close()
+
+
+def test_hwc_layout_is_the_same_frame_channels_last():
+    obs = {}
+    for layout in ("CHW", "HWC"):
+        env = _make("pass", observation={**SMALL["observation"], "layout": layout})
+        expected = (3, 40, 64) if layout == "CHW" else (40, 64, 3)
+        assert env.observation_space["pixels"].shape == expected
+        obs[layout] = env.reset(seed=3)[0]["pixels"]
+        assert env.observation_space["pixels"].contains(obs[layout])
+        env.close()
+    assert obs["HWC"].flags.c_contiguous and obs["CHW"].flags.c_contiguous
+    np.testing.assert_array_equal(obs["HWC"], obs["CHW"].transpose(1, 2, 0))
+    with pytest.raises(ValueError, match="layout.*must be one of \\('CHW', 'HWC'\\), got 'hwc'"):
+        PassEnv(config={"observation": {"layout": "hwc"}})
+    with pytest.raises(ValueError, match="layout.*must be 'CHW' here"):
+        make_driving_env("pass", config={"observation": {"layout": "HWC"}})
 
 
 def test_aux_holds_speed_previous_actions_and_crash_flag():

@@ -66,6 +66,7 @@ class QueueScript:
     def __init__(self, script):
         self.script = list(script)
         self.calls = 0
+        self._get = pygame.event.get  # the real one, also when this script replaces it
 
     def __call__(self):
         frame = (
@@ -76,7 +77,7 @@ class QueueScript:
         self.calls += 1
         for event in frame:
             pygame.event.post(event)
-        return pygame.event.get()
+        return self._get()
 
 
 def drive(events_at: dict[int, list], steps: int = STEPS) -> list[list]:
@@ -352,3 +353,68 @@ def test_cli_options_and_a_session_quit_at_once(tmp_path):
     assert meta["env_config"]["config"]["lead_speed"] == [15.0, 15.0]
     with pytest.raises(TypeError, match="unknown option"):
         record_human_with_options("pass", tmp_path / "x.mcap", {"speed": 1.0})
+
+
+class NoWaitClock:
+    """Stands in for ``pygame.time.Clock``: records the frame rate asked for, never waits."""
+
+    rates: list = []
+
+    def tick(self, fps=0):
+        self.rates.append(fps)
+        return 0
+
+
+def test_infogail_record_human_cli_headless(tmp_path, monkeypatch, capsys):
+    """``infogail-record --env pass --human``, the command itself, driven by injected key events
+    through pygame's event queue: the mode prompt, driving, keep and discard."""
+    pytest.importorskip("infogail_trl.tasks.driving")
+    from infogail_trl.cli.record import main as record_main
+
+    steps, countdown = 8, 15  # the CLI's 1.5 s countdown at 10 Hz
+    wait = [[]] * countdown
+    script = QueueScript(
+        # prompt: 5 is no mode (2 modes), then 2 = "right"; drive right-steering; Enter keeps
+        [[down(K.K_5)], [down(K.K_2)], *wait]
+        + [*drive({0: [down(K.K_RIGHT)], 3: [up(K.K_RIGHT)]}, steps), [down(K.K_RETURN)]]
+        # 1 = "left", full throttle; Backspace discards
+        + [[down(K.K_1)], *wait, *drive({0: [down(K.K_UP)]}, steps), [down(K.K_BACKSPACE)]]
+        # keypad 1 = "left", left-steering; K keeps: 2 kept = 1 per mode, the session ends
+        + [[up(K.K_UP), down(K.K_KP1)], *wait, *drive({1: [down(K.K_LEFT)]}, steps)]
+        + [[down(K.K_k)]]
+    )
+    monkeypatch.setattr(pygame.event, "get", script)
+    NoWaitClock.rates = []
+    monkeypatch.setattr(pygame.time, "Clock", NoWaitClock)
+    applied = spy_applied(monkeypatch)
+    out = tmp_path / "me_pass.mcap"
+    argv = ["--env", "pass", "--human", "--out", str(out), "--episodes-per-mode", "1"]
+    argv += ["--horizon", str(steps), "--width", "64", "--height", "32", "--seed", "5"]
+    assert record_main(argv) == 0
+    assert "2 episodes, 16 steps" in capsys.readouterr().out
+    assert script.calls == len(script.script)  # every scripted frame read, nothing after
+    assert set(NoWaitClock.rates) == {10.0}  # real time: the scenario's 10 Hz
+
+    # the file loads, in the scripted experts' layout; the modes are the ones chosen
+    demos = load_demos(out)
+    assert demos["pixels"].shape == (2 * steps, 3, 32, 64) and demos["pixels"].dtype == torch.uint8
+    assert float(demos["pixels"].float().mean()) > 50  # real frames
+    assert demos["mode"].tolist() == [1] * steps + [0] * steps
+    assert sorted(demo_info(out).modes.items()) == [((0, "left"), 1), ((1, "right"), 1)]
+    # the discarded demonstration (the second attempt, reset seed 6) is absent
+    assert demos["episode_seed"].unique().tolist() == [5, 7]
+    assert demos["episode"].unique().tolist() == [0, 2]
+    # the recorded actions are the ones highway-env applied (the discarded attempt's in between)
+    assert len(applied) == 3 * steps
+    kept = torch.from_numpy(np.stack(applied[:steps] + applied[2 * steps :]))
+    assert torch.equal(demos["action"], kept)
+    steer = demos["action"][:, 1]  # default ramp: 0.05 per step towards +-0.5, falls 0.15
+    torch.testing.assert_close(
+        steer[:steps], torch.tensor([0.05, 0.1, 0.15, 0.0, 0.0, 0.0, 0.0, 0.0]), atol=1e-6, rtol=0
+    )
+    torch.testing.assert_close(steer[steps + 1 : steps + 4], torch.tensor([-0.05, -0.1, -0.15]))
+    assert torch.all(demos["action"][steps:, 0] == 0)  # throttle released before the third
+    # ... and what the env's aux saw as the previous action
+    torch.testing.assert_close(demos["aux"][1:steps, 1:3], demos["action"][: steps - 1])
+    meta = read_demo_metadata(out)
+    assert meta["recorder"]["kind"] == "human" and meta["expert"]["fps"] == 10.0

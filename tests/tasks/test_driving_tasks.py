@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 from torchvision.transforms.functional import resize
+from torchvision.transforms.v2.functional import resize_image
 
 import infogail_trl.tasks.driving as driving
 from infogail_trl.cli.record import main as record_main
@@ -29,12 +31,32 @@ def _env_config(name: str, **overrides) -> dict:
     return env
 
 
+def _assert_the_viewer_shows_frames(path: Path, png: Path, *, episode: int = 0) -> None:
+    """``infogail-demos view`` draws the file's frames as images: the sheet holds highway-env's
+    grey ground and its yellow cars (none of either on a sheet of black frames)."""
+    from matplotlib.image import imread
+
+    from infogail_trl.cli.demos import main as demos_main
+
+    assert ("pixels",) in demo_info(path).image_keys  # frames shown as images by MCAP viewers
+    assert demos_main(["view", str(path), "--episode", str(episode), "--out", str(png)]) == 0
+    sheet = np.round(imread(png)[..., :3] * 255)
+    grey = (np.abs(sheet - 100) <= 2).all(-1).mean()
+    cars = (np.abs(sheet - [200, 200, 0]) <= 8).all(-1).sum()
+    assert grey > 0.05 and cars > 50, f"{png.name}: {grey:.1%} grey pixels, {cars} car pixels"
+
+
 @pytest.mark.parametrize("name, horizon", [("pass", 100), ("turn", 100), ("traffic", 500)])
 def test_config_files_build_their_tasks(name, horizon):
     task = load_task(_env_config(name))
     assert task.can_terminate and task.horizon == horizon
     inputs = task.inputs
-    assert inputs.observation_key == "pixels" and inputs.observation_shape == (3, 110, 200)
+    if task.config.get("features"):  # the policy reads the frozen trunk's features of pixels
+        features = task.features_transform().feature_shape((3, 110, 200))
+        assert inputs.observation_key == "features"
+        assert inputs.observation_shape == tuple(features)
+    else:
+        assert inputs.observation_key == "pixels" and inputs.observation_shape == (3, 110, 200)
     assert inputs.critic_observation_key == "pixels_small"
     assert inputs.critic_observation_shape == (3, 50, 50) and inputs.aux_dim == 6
     assert task.gym_config()["duration"] == horizon / 10
@@ -47,8 +69,12 @@ def test_task_env_specs_small_frame_from_the_same_frame_and_seeds():
     check_env_specs(env)
     td = env.rollout(6, break_when_any_done=False)
     assert td.shape == (2, 6) and td["latent"].shape == (2, 6, 2)
-    expected = resize(td["pixels"].flatten(0, 1), [50, 50], antialias=True)
-    assert torch.equal(td["pixels_small"].flatten(0, 1), expected)
+    frames, small = td["pixels"].flatten(0, 1), td["pixels_small"].flatten(0, 1)
+    assert small.dtype == torch.uint8
+    assert torch.equal(small, resize_image(frames, [50, 50], antialias=True))
+    # within one grey level of torchrl's Resize (torchvision's v1 resize, through float32)
+    float_path = resize(frames, [50, 50], antialias=True)
+    assert (small.int() - float_path.int()).abs().max() <= 1
     rollouts = []
     for _ in range(2):  # two fresh envs with the same seed: the same episodes
         fresh = task.make_env(batch_size=2, seed=3, latent=make_latent({"dim": 2}, seed=0))
@@ -66,7 +92,6 @@ def test_infogail_record_writes_viewable_successful_demos(tmp_path, capsys):
     assert "4 episodes, 240 steps" in capsys.readouterr().out
     info = demo_info(out)
     assert info.complete and info.metadata["mode_names"] == ["left", "right"]
-    assert ("pixels",) in info.image_keys  # frames shown as images by MCAP viewers
     demos = load_demos(out)
     assert demos["pixels"].shape[1:] == (3, 32, 64) and demos["pixels_small"].shape[1:] == (
         3,
@@ -84,14 +109,7 @@ def test_infogail_record_writes_viewable_successful_demos(tmp_path, capsys):
     no_flags = task.mode_metrics(episodes.exclude("next"), episodes["mode"][:, 0], 2)
     assert no_flags["code_consistency"] == 1.0  # loaded without done flags: whole episodes
     # and a person can look at them: the viewer draws an episode's frames and traces
-    from matplotlib.image import imread
-
-    from infogail_trl.cli.demos import main as demos_main
-
-    png = tmp_path / "pass_episode1.png"
-    assert demos_main(["view", str(out), "--episode", "1", "--out", str(png)]) == 0
-    sheet = imread(png)
-    assert sheet.shape[0] > 100 and sheet[..., :3].std() > 0.05  # not a blank page
+    _assert_the_viewer_shows_frames(out, tmp_path / "pass_episode1.png", episode=1)
 
 
 def test_mode_metrics_of_random_rollouts_count_crashes_and_no_mode():
@@ -211,3 +229,17 @@ def test_traffic_records_one_mode_among_cars(tmp_path, capsys):
     episodes = demos.unsqueeze(0)
     metrics = task.mode_metrics(episodes, episodes["mode"][:, 0], 1)
     assert metrics["crash_rate"] == 0.0 and metrics["mean_distance"] > 50
+    _assert_the_viewer_shows_frames(out, tmp_path / "traffic.png")
+
+
+def test_turn_records_and_shows_in_the_viewer(tmp_path, capsys):
+    out = tmp_path / "turn.mcap"
+    short = json.dumps({"scenario": {"straight": 20.0}, "expert": {"switch_s": [5.0, 10.0]}})
+    argv = ["--env", "turn", "--episodes-per-mode", "1", "--horizon", "40", *FRAME]
+    assert record_main([*argv, "--config", short, "--out", str(out)]) == 0
+    assert "2 episodes, 80 steps" in capsys.readouterr().out
+    demos = load_demos(out, keys=["pixels", "mode"])
+    assert demos["pixels"].shape == (80, 3, 32, 64) and demos["mode"].unique().tolist() == [0, 1]
+    assert float(demos["pixels"].float().mean()) > 50  # real frames, not black
+    for episode in (0, 1):
+        _assert_the_viewer_shows_frames(out, tmp_path / f"turn{episode}.png", episode=episode)

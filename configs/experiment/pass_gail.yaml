@@ -1,0 +1,11 @@
+# @package _global_
+# GAIL baseline on pass: the pass preset with lambda_info = 0 (pi still reads the code; Q is
+# trained as a probe and scored, but does not enter the reward). lambda_info is set here too:
+# the pass preset's own trainer.lambda_info (merged after the algo group) would win otherwise.
+defaults:
+  - pass
+  - override /algo: gail
+
+name: pass_gail
+trainer:
+  lambda_info: 0.0

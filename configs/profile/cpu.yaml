@@ -1,0 +1,22 @@
+# @package _global_
+# The compute budget of a visual driving experiment on a 2-core CPU (chosen by measurement; see
+# README "Visual InfoGAIL"): the trunk is the env's CPU trunk (resnet18 cut at layer2 on the
+# half-size 55x100 frame: 128x7x13, the authors' 7x13 grid), the policy's convs are 32 wide
+# instead of 256, and D and Q take fewer, smaller steps per iteration than the authors' 10-20 and 50
+# steps of 500. Everything else is the experiment's (the authors' recipe).
+profile_name: cpu
+threads: 2
+model:
+  conv_channels: [32, 32]
+trainer:
+  iterations: 60
+  critic_steps: 5
+  critic_warmup_steps: 25
+  critic_batch_size: 256
+  posterior_steps: 10
+  posterior_batch_size: 256
+  value_minibatch: 256
+  bc_epochs: 10
+  bc_batch_size: 256
+eval:
+  episodes_per_code: 20

@@ -1,23 +1,28 @@
 """Benchmark: driving scenarios' env steps/s (with and without frames) and frames/s through each
 collector, against raw env loops with the same policy measured in the same run (not a test).
 
-Rows, one run, one scenario (``--env``), every loop with the same policy:
+Rows, one run, one scenario (``--env``), ``--envs`` envs per worker (default 10, the env batch of
+the pass and turn presets), every loop with the same policy:
 
-- *gymnasium loop*: ``gym.make(id)`` stepped in a Python loop, the policy called on each step's
-  ``aux`` (a TensorDict of one step): the env alone, the baseline of the ratios;
+- *gymnasium loop*: ``--envs`` ``gym.make(id)`` envs stepped in a Python loop, the policy
+  called once per step on the stacked ``aux`` of all envs (a TensorDict of one step): the envs
+  alone, the baseline of the ratios;
 - *gymnasium loop, no frames*: the same with highway-env's frame rendering stubbed out
   (``EnvViewer.display`` does nothing and ``get_image`` returns a constant frame), so the
   difference is what the frames cost;
-- *torchrl GymEnv loop*: torchrl's ``GymEnv``, no transform (the wrapper's cost);
-- *task env loop*: the task's env (``make_driving_env``: ``GymEnv`` + ``FrameResize`` to
-  ``pixels_small``) + ``LatentCode``, stepped with ``step_and_maybe_reset`` and stacked as
-  ``env.rollout`` does: the pipeline without a collector;
-- *task env loop, before*: the same with the task env's earlier frames and transforms
-  (``[H, W, 3]`` frames, ``PermuteTransform`` and torchrl's ``Resize``), for comparison;
+- *torchrl GymWrapper(SyncVectorEnv) loop*: the envs in gymnasium's ``SyncVectorEnv`` through
+  torchrl's ``GymWrapper`` + ``LatentCode``, no transform (the wrapper's cost);
+- *task env loop*: the task's env (``make_driving_env(batch_size=envs)``: that vector env +
+  ``FrameResize`` to ``pixels_small``) + ``LatentCode``, stepped with ``step_and_maybe_reset`` and
+  stacked as ``env.rollout`` does: the pipeline without a collector;
+- *task env loop on a SerialEnv of GymEnvs*: the same transforms on torchrl's ``SerialEnv`` of one
+  ``GymEnv`` per env (the env batch before the vector env), and *before*: that ``SerialEnv`` with
+  the earlier frames and transforms (``[H, W, 3]`` frames, ``PermuteTransform`` and torchrl's
+  ``Resize``), for comparison;
 - each collector of ``infogail_trl.collectors.make_collector`` on the task env: ``single``,
   ``multisync`` with 1 and with 2 workers (``--workers``).
 
-Every batch is ``--episodes`` whole episodes per worker (reset at its start, as the collectors
+Every batch is ``--episodes`` whole episodes per env (reset at its start, as the collectors
 do). The policy is the project's ``make_policy`` on ``aux`` + latent (MLP 128-128, TanhNormal,
 sampled as the trainer collects) with its last layer set to brake gently and steer straight
 (``--brake``), so that episodes run to their horizon instead of ending in a crash: the rows
@@ -79,15 +84,16 @@ def scenario_name(env: str) -> str:
 
 
 class TaskEnvFn:
-    """Picklable ``seed -> TransformedEnv(make_driving_env(...), LatentCode)`` for the workers."""
+    """Picklable ``seed -> TransformedEnv(make_driving_env(...), LatentCode)`` for the workers:
+    a batch of ``envs`` envs (gymnasium's ``SyncVectorEnv`` in ``GymWrapper``), as training."""
 
-    def __init__(self, scenario: str, config: dict[str, Any]) -> None:
-        self.scenario, self.config = scenario, dict(config)
+    def __init__(self, scenario: str, config: dict[str, Any], *, envs: int) -> None:
+        self.scenario, self.config, self.envs = scenario, dict(config), int(envs)
 
     def __call__(self, seed: int) -> EnvBase:
         from infogail_trl.tasks.driving import make_driving_env
 
-        env = make_driving_env(self.scenario, config=self.config, seed=seed)
+        env = make_driving_env(self.scenario, config=self.config, seed=seed, batch_size=self.envs)
         env.append_transform(LatentCode(LATENT_DIM, seed=seed))
         return env
 
@@ -149,32 +155,40 @@ def no_frames(shape: tuple[int, int, int]):
 
 
 def gym_loop(
-    gym_id: str, config: dict, policy, *, frames: int, stats: dict | None = None
+    gym_id: str, config: dict, policy, *, envs: int, frames: int, stats: dict | None = None
 ) -> tuple[Callable[[], None], Callable[[], None]]:
-    """``(one_batch, close)`` of the plain gymnasium loop: ``frames`` steps per batch, reset at
-    each batch and episode end; ``stats`` counts its ``episodes`` and ``steps``."""
+    """``(one_batch, close)`` of the plain gymnasium loop over ``envs`` envs: per step, one
+    policy call on the stacked ``aux`` of all envs, then each env stepped in turn (reset at its
+    episode end): ``frames`` steps of each env per batch, every env reset at the batch start;
+    ``stats`` counts its ``episodes`` and ``steps``."""
     import gymnasium as gym
 
     import infogail_trl.envs  # noqa: F401  (registers the ids)
 
-    env = gym.make(gym_id, config=config)
-    latent = torch.eye(LATENT_DIM)[0]
+    env_list = [gym.make(gym_id, config=config) for _ in range(envs)]
+    latent = torch.eye(LATENT_DIM)[0].expand(envs, LATENT_DIM)
     stats = {"episodes": 0, "steps": 0} if stats is None else stats
 
-    def act(obs) -> np.ndarray:
-        td = TensorDict(aux=torch.from_numpy(obs["aux"]), latent=latent)
-        return policy(td)["action"].numpy()
+    def act(observations: list) -> np.ndarray:
+        aux = torch.from_numpy(np.stack([o["aux"] for o in observations]))
+        return policy(TensorDict(aux=aux, latent=latent, batch_size=[envs]))["action"].numpy()
 
     def one_batch() -> None:
-        obs, _ = env.reset()
+        observations = [env.reset()[0] for env in env_list]
         for _ in range(frames):
-            obs, _, terminated, truncated, _ = env.step(act(obs))
-            stats["steps"] += 1
-            if terminated or truncated:
-                stats["episodes"] += 1
-                obs, _ = env.reset()
+            actions = act(observations)
+            for i, env in enumerate(env_list):
+                observations[i], _, terminated, truncated, _ = env.step(actions[i])
+                stats["steps"] += 1
+                if terminated or truncated:
+                    stats["episodes"] += 1
+                    observations[i], _ = env.reset()
 
-    return one_batch, env.close
+    def close() -> None:
+        for env in env_list:
+            env.close()
+
+    return one_batch, close
 
 
 def torchrl_loop(
@@ -199,13 +213,14 @@ def torchrl_loop(
 def collector_loop(
     kind: str, env_fn: TaskEnvFn, policy, *, workers: int, frames: int, stack: ExitStack
 ) -> tuple[Callable[[], TensorDictBase], float]:
-    """``(next batch, start-up seconds)`` of one ``make_collector`` kind, shut down by ``stack``."""
+    """``(next batch, start-up seconds)`` of one ``make_collector`` kind, shut down by ``stack``:
+    ``frames`` steps of each env of each worker per batch."""
     start = time.perf_counter()
     collector = make_collector(
         kind,
         create_env_fn=env_fn,
         policy=policy,
-        frames_per_batch=frames * workers,
+        frames_per_batch=frames * env_fn.envs * workers,
         num_workers=workers,
         seed=SEED,
     )
@@ -282,7 +297,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--width", type=int, default=200, help="frame width (default 200)")
     parser.add_argument("--height", type=int, default=110, help="frame height (default 110)")
     parser.add_argument("--horizon", type=int, default=100, help="steps per episode")
-    parser.add_argument("--episodes", type=int, default=2, help="episodes per worker per batch")
+    parser.add_argument("--episodes", type=int, default=2, help="episodes per env per batch")
+    parser.add_argument(
+        "--envs", type=int, default=10, help="envs per worker (the pass/turn presets' n_envs: 10)"
+    )
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=5, help="rounds of the loops in turn")
     parser.add_argument("--batches", type=int, default=1, help="timed batches per loop a round")
@@ -300,35 +318,50 @@ def main(argv: list[str] | None = None) -> None:
     policy = bench_policy(brake=args.brake)
     frames = args.episodes * args.horizon
     timing = {"warmup": args.warmup, "repeats": args.repeats, "batches": args.batches}
-    env_fn = TaskEnvFn(scenario, config)
+    envs = args.envs
+    env_fn = TaskEnvFn(scenario, config, envs=envs)
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
         f"average at start {load[0]:.2f} (shared machine: other jobs run alongside); torch "
         f"{torch.__version__}, 1 thread per process. {gym_id}, frames {args.height}x"
-        f"{args.width}, {args.horizon} steps per episode, {args.episodes} episodes per worker "
-        f"per batch; {args.repeats} rounds of {args.batches} batches per loop\n"
+        f"{args.width}, {args.horizon} steps per episode, {envs} envs per worker, "
+        f"{args.episodes} episodes per env per batch; {args.repeats} rounds of {args.batches} "
+        "batches per loop\n"
     )
     started = time.perf_counter()
     stats = {"episodes": 0, "steps": 0}
 
-    def plain_gym_env() -> EnvBase:
-        from infogail_trl.tasks.driving import _gym_env
+    def plain_vector_env() -> EnvBase:
+        from infogail_trl.tasks.driving import _vector_env
 
-        env = _gym_env(gym_id, config)
+        env = _vector_env(gym_id, config, envs)
         env.set_seed(SEED)
         return TransformedEnv(env, LatentCode(LATENT_DIM, seed=SEED))
 
-    def task_env_before() -> EnvBase:
-        from torchrl.envs import Compose, GymEnv, PermuteTransform, Resize
+    def serial_env(layout: str) -> EnvBase:
+        from torchrl.envs import GymEnv, SerialEnv
 
-        hwc = {**config, "observation": {**config["observation"], "layout": "HWC"}}
-        env = GymEnv(gym_id, config=hwc)
+        frames_config = {**config, "observation": {**config["observation"], "layout": layout}}
+        env = SerialEnv(envs, partial(GymEnv, gym_id, config=frames_config))
         env.set_seed(SEED)
+        return env
+
+    def task_env_serial() -> EnvBase:
+        from infogail_trl.tasks.driving import driving_transforms
+
+        env = TransformedEnv(serial_env("CHW"), driving_transforms(small_size=50))
+        env.append_transform(LatentCode(LATENT_DIM, seed=SEED))
+        return env
+
+    def task_env_before() -> EnvBase:
+        from torchrl.envs import Compose, PermuteTransform, Resize
+
         small = Resize(50, 50, in_keys=["pixels"], out_keys=["pixels_small"])
         permute = PermuteTransform((-1, -3, -2), in_keys=["pixels"])
-        return TransformedEnv(env, Compose(permute, small, LatentCode(LATENT_DIM, seed=SEED)))
+        latent = LatentCode(LATENT_DIM, seed=SEED)
+        return TransformedEnv(serial_env("HWC"), Compose(permute, small, latent))
 
     def without_frames(run_batch: Callable[[], None]) -> Callable[[], None]:
         def run() -> None:
@@ -340,16 +373,17 @@ def main(argv: list[str] | None = None) -> None:
     # name -> (workers, seconds per round, gymnasium loop seconds in the same rounds, start-up)
     rows: dict[str, tuple[int, list[float], list[float], float | None]] = {}
     with ExitStack() as stack:
-        gym_batch, close = gym_loop(gym_id, config, policy, frames=frames, stats=stats)
+        gym_batch, close = gym_loop(gym_id, config, policy, envs=envs, frames=frames, stats=stats)
         stack.callback(close)
         loops = {"gymnasium loop (frames)": gym_batch}
-        no_frames_batch, close = gym_loop(gym_id, config, policy, frames=frames)
+        no_frames_batch, close = gym_loop(gym_id, config, policy, envs=envs, frames=frames)
         stack.callback(close)
         loops["gymnasium loop, no frames"] = without_frames(no_frames_batch)
         for name, make in (
-            ("torchrl GymEnv loop (+ LatentCode)", plain_gym_env),
+            ("torchrl GymWrapper(SyncVectorEnv) loop (+ LatentCode)", plain_vector_env),
             ("task env loop (+ FrameResize)", lambda: env_fn(SEED)),
-            ("task env loop, before ([H,W,3] + Permute + Resize)", task_env_before),
+            ("task env loop on a SerialEnv of GymEnvs", task_env_serial),
+            ("task env loop, before (SerialEnv, [H,W,3] + Permute + Resize)", task_env_before),
         ):
             loops[name], close = torchrl_loop(make, policy, frames=frames)
             stack.callback(close)
@@ -363,7 +397,7 @@ def main(argv: list[str] | None = None) -> None:
             rows[name] = (1, seconds, gym_times, startup if name == "collector single" else None)
     for kind, workers in (("multisync", 1), ("multisync", args.workers)):
         with ExitStack() as stack:  # one multi-process collector at a time, beside the baseline
-            gym_batch, close = gym_loop(gym_id, config, policy, frames=frames)
+            gym_batch, close = gym_loop(gym_id, config, policy, envs=envs, frames=frames)
             stack.callback(close)
             batch, startup = collector_loop(
                 kind, env_fn, policy, workers=workers, frames=frames, stack=stack
@@ -373,7 +407,7 @@ def main(argv: list[str] | None = None) -> None:
             rows[name] = (workers, times[kind], times["gym"], startup)
 
     def fps(seconds: list[float], workers: int = 1) -> list[float]:
-        return [frames * workers * args.batches / t for t in seconds]
+        return [frames * envs * workers * args.batches / t for t in seconds]
 
     def paired(name: str) -> float:
         """Median over rounds of this loop's frames/s over the gymnasium loop's in that round."""

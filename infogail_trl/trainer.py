@@ -125,6 +125,8 @@ class TrainerConfig:
     cg_iters: int = 10
     line_search_steps: int = 10
     line_search_ratio: float = 0.8
+    # Fisher-vector products on every k-th sample (1: the whole batch, as the authors)
+    fisher_stride: int = 1
     ppo_clip: float = 0.2
     ppo_epochs: int = 10
     ppo_minibatch: int = 512
@@ -611,6 +613,7 @@ class InfoGAILTrainer:
             cg_iters=self.config.cg_iters,
             backtracks=self.config.line_search_steps,
             backtrack_ratio=self.config.line_search_ratio,
+            fisher_stride=self.config.fisher_stride,
         )
         stats.update(self.update_value(flat))
         self.collector.update_policy_weights_()

@@ -260,3 +260,148 @@ def test_transforms_notebook_uses_our_transforms_and_a_plain_module(
     ]
     assert report["ours"] == [True, False, True, True]
     assert report["plain_posterior"]
+
+
+# -- 03: the visual pipeline on pass, step by step -----------------------------------------------
+VISUAL = NOTEBOOKS / "03_visual_infogail_pass.ipynb"
+VISUAL_MARK = "NOTEBOOK_VISUAL "
+# reports what the notebook built
+VISUAL_REPORT_CELL = f"""
+import json
+print({VISUAL_MARK!r} + json.dumps({{
+    "transforms": [type(t).__name__ for t in env.transform],
+    "features": list(features.shape),
+    "trunk": repr(trunk),
+    "kl": policy_stats["kl"],
+    "max_kl": config.max_kl,
+    "iterations": trainer.iteration,
+    "frames": trainer.frames,
+    "metrics": {{k: v for k, v in metrics.items() if isinstance(v, (int, float, list))}},
+}}))
+"""
+# 2 iterations of 2 envs x 100 steps, 2 demonstrations per mode, 2 evaluation rollouts per code
+VISUAL_BUDGET = {
+    "INFOGAIL_NB_ITERATIONS": "2",
+    "INFOGAIL_NB_ENVS": "2",
+    "INFOGAIL_NB_DEMOS": "2",
+    "INFOGAIL_NB_EVAL": "2",
+    "INFOGAIL_NB_SEED": "0",
+}
+
+
+def _quick_pass_trunk(data_root: Path) -> tuple[tuple[int, int, int], torch.nn.Module]:
+    """Frame shape and frozen trunk (``ResNetFeatures``) of the task of ``infogail-train
+    experiment=pass profile=quick`` (what notebook 03 builds)."""
+    from infogail_trl.cli.reproduce import compose_run_config
+    from infogail_trl.experiment import build_task
+
+    task = build_task(
+        compose_run_config("pass", "infogail", profile="quick", seed=0, data_root=data_root)
+    )
+    return task.frame_shape, task.features_transform()
+
+
+@pytest.fixture(scope="module")
+def executed_visual(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> tuple[nbformat.NotebookNode, Path]:
+    """Notebook 03 executed at a tiny budget in a fresh working dir (its data root too)."""
+    workdir = tmp_path_factory.mktemp("nb_visual")
+    env = {**VISUAL_BUDGET, "INFOGAIL_NB_DATA": str(workdir)}
+    return _execute(VISUAL, workdir, env=env, report_cell=VISUAL_REPORT_CELL), workdir
+
+
+def test_visual_notebook_runs(executed_visual: tuple[nbformat.NotebookNode, Path]) -> None:
+    nb, workdir = executed_visual
+    text = _stream_text(nb)
+    report = _marked(nb, VISUAL_MARK)
+    # the budget came from the environment
+    assert (
+        "2 iterations, 2 environments, 2 demonstrations per mode, 2 evaluation rollouts per "
+        "code, seed 0"
+    ) in text
+    # both envs passed check_env_specs (which raises otherwise); the task env's transforms
+    assert "check_env_specs (driving env): ok" in text
+    assert "check_env_specs (task env): ok" in text
+    assert report["transforms"] == ["FrameResize", "ResNetFeatures", "LatentCode"]
+    # the demos were recorded under the data root, their features cached next to them
+    demo = workdir / "data" / "demos" / "pass_e2_h100_s0.mcap"
+    assert demo.is_file()
+    assert len(list(Path(f"{demo}.features").iterdir())) == 1
+    assert "400 expert steps" in text
+    # 30 % held out by demonstration: 1 of the 2 of each mode
+    assert "train: 200 pairs, demonstrations per mode [1, 1]" in text
+    assert "held-out: 200 pairs, demonstrations per mode [1, 1]" in text
+    # one iteration by hand, then train_iteration() up to the budget
+    assert "iteration 1: batch (2, 100)" in text
+    assert "iteration 2: 400 frames" in text
+    assert (report["iterations"], report["frames"]) == (2, 400)
+    # the two frames, the expert vs the policy by code, the strip of frames per code
+    assert _images(nb) == 3
+    assert (workdir / "outputs" / "03_visual_infogail_pass" / "compare.png").is_file()
+
+
+def test_visual_notebook_features_are_the_trunks(
+    executed_visual: tuple[nbformat.NotebookNode, Path], tmp_path: Path
+) -> None:
+    """The features the notebook shows are what the quick profile's trunk gives its frames."""
+    from infogail_trl.transforms import ResNetFeatures
+
+    nb, _ = executed_visual
+    text = _stream_text(nb)
+    frame_shape, trunk = _quick_pass_trunk(tmp_path)
+    # env.features of the quick profile: resnet18 cut after layer1, seeded random weights
+    assert repr(trunk) == repr(
+        ResNetFeatures(arch="resnet18", layer="layer1", weights=None, seed=0)
+    )
+    expected = tuple(trunk.feature_shape(frame_shape))
+    assert frame_shape == (3, 32, 64) and expected == (64, 8, 16)
+    assert f"features of one frame: {expected} torch.float32" in text
+    assert _marked(nb, VISUAL_MARK)["features"] == list(expected)
+    assert _marked(nb, VISUAL_MARK)["trunk"] == repr(trunk)
+    # in the env: a 5-step rollout of 2 envs
+    assert f"'features': torch.float32, {(2, 5, *expected)}" in text
+    assert "cpu profile's trunk on a 110x200 frame: (128, 7, 13)" in text
+
+
+def test_visual_notebook_trpo_steps_stay_in_the_trust_region(
+    executed_visual: tuple[nbformat.NotebookNode, Path],
+) -> None:
+    nb, _ = executed_visual
+    text = _stream_text(nb)
+    report = _marked(nb, VISUAL_MARK)
+    by_hand = re.search(
+        r"iteration 1: batch \(2, 100\), TRPO KL ([0-9.e-]+) \(max_kl ([0-9.]+)\)", text
+    )
+    assert by_hand, text[-2000:]
+    kl, max_kl = float(by_hand.group(1)), float(by_hand.group(2))
+    assert max_kl == report["max_kl"] == 0.01  # configs/policy_opt/trpo.yaml
+    assert 0.0 < kl <= max_kl and kl == pytest.approx(report["kl"], abs=1e-5)
+    later = re.search(r"iteration 2: 400 frames, reward [-0-9.]+, TRPO KL ([0-9.e-]+)", text)
+    assert later and 0.0 < float(later.group(1)) <= max_kl
+
+
+def test_visual_notebook_metrics_are_in_their_ranges(
+    executed_visual: tuple[nbformat.NotebookNode, Path],
+) -> None:
+    nb, _ = executed_visual
+    text = _stream_text(nb)
+    metrics = _marked(nb, VISUAL_MARK)["metrics"]
+    acc = re.search(
+        r"posterior accuracy on held-out pairs: ([0-9.]+) \(code -> mode \[(.*?)\], chance 0.50\)",
+        text,
+    )
+    assert acc, text[-2000:]
+    # best matching of 2 codes to 2 modes of equally many pairs: never below 1/2
+    assert 0.5 <= float(acc.group(1)) <= 1.0
+    assert float(acc.group(1)) == pytest.approx(metrics["posterior_accuracy"], abs=5e-4)
+    assert sorted(int(m) for m in acc.group(2).split(",")) == [0, 1]
+    modes = re.search(r"modes reproduced: (\d) of 2", text)
+    assert modes and 0 <= int(modes.group(1)) <= 2
+    for name in ("code consistency", "crash rate"):
+        value = re.search(rf"{name}: ([0-9.]+)", text)
+        assert value and 0.0 <= float(value.group(1)) <= 1.0, name
+    # 2 rollouts of each of the 2 codes, each followed mode 0, 1 or none (-1)
+    assert (metrics["num_codes"], metrics["episodes_per_code"]) == (2, 2)
+    assert len(metrics["trajectory_mode"]) == 4
+    assert set(metrics["trajectory_mode"]) <= {-1, 0, 1}

@@ -126,3 +126,53 @@ def test_dry_run_another_config_and_another_profile(reproduced, capsys):
     assert reproduce.main([*other, "--dry-run"]) == 2
     assert "holds the results of profile 'quick'" in capsys.readouterr().err
     assert (out / "results.md").stat().st_mtime_ns == results
+
+
+def test_train_only_trains_the_chosen_algos_and_writes_no_results(reproduced, tmp_path, capsys):
+    _, data, _ = reproduced
+    out = tmp_path / "shared"
+    argv = ["--profile", "quick", "--tasks", "pass", "--seeds", "1", "--out", str(out)]
+    argv += ["--data-root", str(data)]
+    # a subset of the algorithms cannot make the results, which compare all of them
+    assert reproduce.main([*argv, "--algos", "bc"]) == 2
+    assert "needs train_only" in capsys.readouterr().err
+    assert reproduce.main([*argv, "--algos", "bc", "--train-only"]) == 0
+    assert (out / "runs" / "pass_bc" / "seed1" / "metrics.json").is_file()
+    assert not (out / "runs" / "pass_infogail").exists()
+    assert not (out / "runs" / "pass_gail").exists()
+    assert not (out / "results.md").exists()
+    assert reproduce.main([*argv, "--dry-run"]) == 0
+    printed = capsys.readouterr().out
+    assert "pass_bc seed1: done" in printed and "pass_gail seed1: train" in printed
+
+
+def test_results_only_writes_the_complete_runs_and_lists_the_missing(
+    reproduced, tmp_path, monkeypatch
+):
+    import shutil
+
+    out, data, _ = reproduced
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    (copy / "runs" / "pass_gail" / "seed0" / "metrics.json").unlink()  # GAIL seed 0 unfinished
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("--results-only trained a run")
+
+    monkeypatch.setattr(reproduce, "run_training", no_training)
+    argv = ["--profile", "quick", "--tasks", "pass", "--seeds", "0", "7", "--out", str(copy)]
+    assert reproduce.main([*argv, "--data-root", str(data), "--results-only"]) == 0
+    text = (copy / "results.md").read_text()
+    assert "--results-only" in text
+    missing = text.split("planned runs are not trained yet", 1)
+    assert missing[0].rstrip().endswith("4") and "pass_gail seed0" in missing[1].split("\n", 1)[0]
+    for algo in reproduce.ALGOS:
+        assert f"pass_{algo} seed7" in text
+        assert not (copy / "runs" / f"pass_{algo}" / "seed7").exists()
+    assert "| InfoGAIL (Q) |" in text  # seed 0's Table 1 is there
+    trajectories = text.split("Trajectories by code", 1)[1].split("\n\n", 2)[1]
+    assert "| GAIL | not trained yet |" in trajectories and "seed 7" not in trajectories
+    assert "vs BC, GAIL, InfoGAIL, seed 0" not in text  # no comparison without GAIL
+    # nothing complete: an error, not an empty page
+    empty = ["--profile", "quick", "--tasks", "turn", "--seeds", "0", "--out", str(copy)]
+    assert reproduce.main([*empty, "--data-root", str(data), "--results-only"]) == 2

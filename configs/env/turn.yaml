@@ -5,7 +5,7 @@
 # (the algo config, merged after this file, sets trainer.critic_reward_offset: 0.0).
 task: infogail_trl.tasks.driving:TurnTask
 name: turn
-# envs in one env batch (per collector worker): a SerialEnv of GymEnvs
+# envs in one env batch (per collector worker): one gymnasium SyncVectorEnv in torchrl's GymWrapper
 n_envs: 2
 # steps per episode at 10 Hz (sets the scenario's duration)
 horizon: 100

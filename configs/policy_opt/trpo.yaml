@@ -11,3 +11,6 @@ line_search_ratio: 0.8
 value_lr: 1.0e-3
 value_epochs: 5
 value_minibatch: 512
+# Fisher-vector products on every k-th sample of the batch (1: all of it, the authors'; OpenAI
+# baselines' TRPO uses 5)
+fisher_stride: 1

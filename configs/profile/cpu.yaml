@@ -3,7 +3,9 @@
 # README "Visual InfoGAIL"): the trunk is the env's CPU trunk (resnet18 cut at layer2 on the
 # half-size 55x100 frame: 128x7x13, the authors' 7x13 grid), the policy's convs are 32 wide
 # instead of 256, and D and Q take fewer, smaller steps per iteration than the authors' 10-20 and 50
-# steps of 500. Everything else is the experiment's (the authors' recipe).
+# steps of 500, and TRPO's Fisher-vector products use every 5th sample (as OpenAI baselines' TRPO;
+# one TRPO step 3.8-4.1 s -> 0.86 s on a 1000-frame batch, README). Everything else is the
+# experiment's (the authors' recipe).
 profile_name: cpu
 threads: 2
 model:
@@ -16,6 +18,7 @@ trainer:
   posterior_steps: 10
   posterior_batch_size: 256
   value_minibatch: 256
+  fisher_stride: 5
   bc_epochs: 10
   bc_batch_size: 256
 eval:

@@ -3,6 +3,8 @@
     infogail-reproduce --profile cpu                    # docs/results/cpu/results.md
     infogail-reproduce --profile quick --tasks pass --seeds 0 --out /tmp/quick
     infogail-reproduce --profile cpu --dry-run          # what would be trained, what is done
+    infogail-reproduce --profile cpu --seeds 1 --algos gail bc --train-only  # share the training
+    infogail-reproduce --profile cpu --results-only     # results.md of the runs done so far
     infogail-reproduce --profile faithful device=cuda   # hydra overrides for every run
 
 For each task, algorithm (InfoGAIL, GAIL, BC) and seed, a run folder
@@ -27,7 +29,6 @@ mean ± sd over seeds), the per-run metrics, the targets of issue 9, the figures
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
 import json
 import os
@@ -35,7 +36,7 @@ import platform
 import shutil
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from infogail_trl._atomic import atomic_write_text
+from infogail_trl._threads import torch_threads
 from infogail_trl.cli.train import CONFIG_DIR, RESUME_MUTABLE, config_differences, run_training
 
 __all__ = [
@@ -97,31 +99,6 @@ _START = [time.perf_counter()]
 def _log(message: str) -> None:
     elapsed = time.perf_counter() - _START[0]
     print(f"[infogail-reproduce {elapsed:.0f} s] {message}", file=sys.stderr, flush=True)
-
-
-@contextlib.contextmanager
-def _torch_threads(threads: int) -> Iterator[None]:
-    """Hold torch's intra-op threads at ``threads`` (a run's ``threads``), restored after.
-
-    Closing a torchrl batched env (``SerialEnv``) sets torch's thread count back up to the
-    count torchrl saw at its import (``torchrl._THREAD_POOL_INIT``: all cores, where torchrl was
-    imported before any ``set_num_threads``); ``run_training`` sets ``cfg.threads`` before
-    training, so its evaluation, after the trainer's env is closed, would run on every core.
-    On this 2-core machine that made a quick run 3-6x slower (measured: BC run 34 s on 2
-    threads vs 5 s on 1). Capping torchrl's restore value keeps the config's count.
-    """
-    import torchrl
-
-    saved = (torch.get_num_threads(), getattr(torchrl, "_THREAD_POOL_INIT", None))
-    torch.set_num_threads(int(threads))
-    if saved[1] is not None:
-        torchrl._THREAD_POOL_INIT = int(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(saved[0])
-        if saved[1] is not None:
-            torchrl._THREAD_POOL_INIT = saved[1]
 
 
 # ------------------------------------------------------------------------------ configs
@@ -291,8 +268,10 @@ def plan_runs(
     data_root: str | os.PathLike,
     overrides: Sequence[str] = (),
     points: int = 4,
+    algos: Sequence[str] = ALGOS,
 ) -> list[PlannedRun]:
-    """Every run of the reproduction, task by task, seed by seed, :data:`ALGOS` in order.
+    """Every run of the reproduction, task by task, seed by seed, ``algos`` (by default
+    :data:`ALGOS`) in that order.
 
     Example:
         >>> runs = plan_runs(profile="quick", tasks=["pass"], seeds=[0], out="out", data_root=".")
@@ -302,7 +281,7 @@ def plan_runs(
     runs = []
     for task in tasks:
         for seed in seeds:
-            for algo in ALGOS:
+            for algo in (a for a in ALGOS if a in algos):
                 extra = _overrides(task, algo, profile=profile, seed=seed, data_root=data_root)
                 cfg = compose_run_config(
                     task, algo, profile=profile, seed=seed, data_root=data_root, overrides=overrides
@@ -373,7 +352,7 @@ def ensure_run(run: PlannedRun, *, force: bool = False) -> bool:
             + (f", continuing {checkpoint}" if resume else "")
         )
         t0, trained = time.perf_counter(), True
-        with _torch_threads(int(run.config.get("threads", 1))):
+        with torch_threads(int(run.config.get("threads", 1))):
             metrics = run_training(_stage_config(run, stage, resume), run.run_dir)
         timing["wall_s"] = round(float(timing["wall_s"]) + time.perf_counter() - t0, 2)
         _write_json(run.run_dir / _MANIFEST, timing)
@@ -746,9 +725,6 @@ def _task_section(
     options: Mapping[str, Any],
     force: bool,
 ) -> list[str]:
-    from infogail_trl.cli.evaluate import compare_runs, metrics_table
-    from infogail_trl.evaluation import mode_classifier_markdown
-
     figures = out / "figures" / task
     figures.mkdir(parents=True, exist_ok=True)
     seeds = sorted({r.seed for r in runs})
@@ -760,7 +736,21 @@ def _task_section(
 
     lines += [f"### Table 1 ({task}): the mode of single (frame, aux, action) pairs", ""]
     lines += [f"`{command}`", ""]
-    lines += [mode_classifier_markdown(tables, paper=task == "pass"), ""]
+    if not tables:
+        lines += ["No complete InfoGAIL run of this task yet: Table 1 is not written.", ""]
+    else:
+        lines += _table1_lines(task, tables, first, options)
+    lines += _behaviour_lines(task, runs, by_algo, first, command, out, tables)
+    lines += _figure_lines(task, runs, seeds, figures, out, force=force)
+    return lines
+
+
+def _table1_lines(
+    task: str, tables: Sequence[Mapping[str, Any]], first: DictConfig, options: Mapping[str, Any]
+) -> list[str]:
+    from infogail_trl.evaluation import mode_classifier_markdown
+
+    lines = [mode_classifier_markdown(tables, paper=task == "pass"), ""]
     t0 = tables[0]
     lines += [
         f"Accuracy on the held-out demonstrations ({t0['episodes']['heldout']} episodes, "
@@ -779,8 +769,23 @@ def _task_section(
             f"Fits at this profile's budget (TABLE1_OPTIONS): `{json.dumps(dict(options))}`.",
             "",
         ]
+    return lines
 
-    mode_names = (by_algo["infogail"][0] if by_algo["infogail"] else {}).get("mode_names", [])
+
+def _behaviour_lines(
+    task: str,
+    runs: Sequence[PlannedRun],
+    by_algo: Mapping[str, list],
+    first: DictConfig,
+    command: str,
+    out: Path,
+    tables: Sequence[Mapping[str, Any]],
+) -> list[str]:
+    from infogail_trl.cli.evaluate import metrics_table
+
+    named = next((m for ms in by_algo.values() for m in ms if m.get("mode_names")), {})
+    mode_names = named.get("mode_names", [])
+    lines: list[str] = []
     lines += [f"### Behaviour of the codes ({task}; modes: {', '.join(mode_names)})", ""]
     lines += [f"`{command}`", "", behaviour_markdown(by_algo), ""]
     lines += [
@@ -802,10 +807,25 @@ def _task_section(
         "",
     ]
     lines += [f"### Targets (issue 9, {task})", "", _targets_markdown(tables, by_algo), ""]
+    return lines
 
-    lines += [f"### Figures ({task})", ""]
+
+def _figure_lines(
+    task: str,
+    runs: Sequence[PlannedRun],
+    seeds: Sequence[int],
+    figures: Path,
+    out: Path,
+    *,
+    force: bool,
+) -> list[str]:
+    from infogail_trl.cli.evaluate import compare_runs
+
+    lines = [f"### Figures ({task})", ""]
     for seed in seeds:
         trio = {r.algo: r for r in runs if r.seed == seed}
+        if set(trio) != set(ALGOS):
+            continue  # a seed whose three runs are not all complete: no comparison yet
         path = figures / f"compare_seed{seed}.png"
         dirs = [trio[a].run_dir for a in ("bc", "gail", "infogail")]
         if _stale(path, [d / "eval_trajectories.pt" for d in dirs], force=force):
@@ -829,7 +849,11 @@ def _task_section(
     ]
     for algo in ALGOS:
         cells = []
-        for run in (r for r in runs if r.algo == algo):
+        for seed in seeds:
+            run = next((r for r in runs if r.algo == algo and r.seed == seed), None)
+            if run is None:
+                cells.append("not trained yet")
+                continue
             links = []
             for name in ("trajectories", "frames"):
                 src = run.run_dir / "figures" / f"{name}.png"
@@ -921,9 +945,18 @@ def reproduce(
     dry_run: bool = False,
     overrides: Sequence[str] = (),
     points: int = 4,
+    algos: Sequence[str] = ALGOS,
+    train_only: bool = False,
+    results_only: bool = False,
 ) -> Path | None:
     """Train what is missing, then write ``out/results.md``; returns its path (``dry_run``:
     prints the plan, writes nothing, returns ``None``).
+
+    ``train_only`` trains the planned runs (of ``algos`` only, if given) and stops there,
+    returning ``None``: to share the training among processes or machines (each its own
+    ``--algos`` or ``--seeds``); a later call without it writes ``results.md``.
+    ``results_only`` trains nothing: ``results.md`` is written from the planned runs that are
+    complete, and lists the others as not trained yet (a reproduction in progress).
 
     ``out`` defaults to ``docs/results/<profile>`` (so one profile never overwrites another's
     results; a folder holding another profile's results is refused unless ``force``),
@@ -939,6 +972,15 @@ def reproduce(
             f"infogail-reproduce: tasks must be among {TASKS} and seeds given, got tasks "
             f"{list(tasks)}, seeds {list(seeds)}"
         )
+    if not algos or any(a not in ALGOS for a in algos):
+        raise ValueError(f"infogail-reproduce: algos must be among {ALGOS}, got {list(algos)}")
+    if train_only and results_only:
+        raise ValueError("infogail-reproduce: train_only and results_only exclude each other")
+    if set(algos) != set(ALGOS) and not train_only:
+        raise ValueError(
+            f"infogail-reproduce: algos {list(algos)} needs train_only (--train-only): the "
+            f"results compare every algorithm {ALGOS}"
+        )
     runs = plan_runs(
         profile=profile,
         tasks=tasks,
@@ -947,6 +989,7 @@ def reproduce(
         data_root=data_root,
         overrides=overrides,
         points=points,
+        algos=algos,
     )
     manifest = _read_json(out / _MANIFEST)
     if manifest is not None and manifest.get("profile") != profile and not force:
@@ -965,14 +1008,26 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / _MANIFEST, {"profile": profile})
     trained = set()
+    missing = [run for run in runs if results_only and not run.complete()]
+    absent = {id(run) for run in missing}
     for run in runs:
+        if results_only:
+            continue
         if ensure_run(run, force=force):
             trained.add(run.name)
         else:
             _log(f"{run.name}: complete, skipped ({run.run_dir / 'metrics.json'})")
+    runs = [run for run in runs if id(run) not in absent]
+    if not runs:
+        raise ReproduceError(f"{out}: no complete run to write results from (--results-only)")
     t_runs = time.perf_counter() - t_start
+    if train_only:
+        _log(f"trained {len(trained)} of {len(runs)} runs ({t_runs:.0f} s); no results written")
+        return None
 
-    command = _command(profile, tasks, [int(s) for s in seeds], overrides)
+    command = _command(
+        profile, tasks, [int(s) for s in seeds], [*overrides, *(["--results-only"] * results_only)]
+    )
     options = TABLE1_OPTIONS.get(profile, {})
     cfg = runs[0].config
     lines = [
@@ -998,8 +1053,15 @@ def reproduce(
         _settings_markdown(cfg),
         "",
     ]
-    for task in tasks:
-        with _torch_threads(int(cfg.get("threads", 1))):
+    if missing:
+        lines += [
+            f"**A reproduction in progress:** {len(missing)} planned runs are not trained yet "
+            f"and are absent from every table below: {', '.join(r.name for r in missing)} "
+            "(the same command without `--results-only` trains them).",
+            "",
+        ]
+    for task in (t for t in tasks if any(r.task == t for r in runs)):
+        with torch_threads(int(cfg.get("threads", 1))):
             lines += _task_section(
                 task,
                 [r for r in runs if r.task == task],
@@ -1048,6 +1110,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=4,
         help="InfoGAIL evaluation points, BC init and end included (1: the end only)",
     )
+    parser.add_argument(
+        "--algos",
+        nargs="+",
+        default=list(ALGOS),
+        choices=ALGOS,
+        help="train only these algorithms' runs (with --train-only)",
+    )
+    parser.add_argument(
+        "--train-only",
+        action="store_true",
+        help="train the planned runs and stop (no results.md): to share the training",
+    )
+    parser.add_argument(
+        "--results-only",
+        action="store_true",
+        help="train nothing: results.md from the complete runs, the others listed as missing",
+    )
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run (KEY=VALUE)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -1062,6 +1141,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             dry_run=args.dry_run,
             overrides=args.overrides,
             points=args.progress_points,
+            algos=args.algos,
+            train_only=args.train_only,
+            results_only=args.results_only,
         )
     except (ReproduceError, FileNotFoundError, ValueError, KeyError) as err:
         print(f"infogail-reproduce: {err}", file=sys.stderr)

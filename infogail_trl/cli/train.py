@@ -25,6 +25,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from infogail_trl._threads import torch_threads
 from infogail_trl.experiment import (
     build_task,
     build_trainer,
@@ -180,8 +181,14 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
     With ``cfg.resume`` (a checkpoint or its folder) the config is first checked against the
     checkpoint's (:func:`check_resume_config`), then training continues from it, appending to
-    the CSV logs in ``run_dir``.
+    the CSV logs in ``run_dir``. Torch's intra-op threads are held at ``cfg.threads`` for the
+    whole run (:func:`~infogail_trl._threads.torch_threads`) and restored on return.
     """
+    with torch_threads(int(cfg.get("threads", 1))):
+        return _run_training(cfg, run_dir)
+
+
+def _run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     from infogail_trl import evaluation
 
     run_dir = Path(run_dir)
@@ -191,7 +198,6 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         checkpoint = _checkpoint_path(resume)
         check_resume_config(cfg, checkpoint)
     run_dir.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(int(cfg.get("threads", 1)))
     config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     (run_dir / "config.yaml").write_text(config_yaml)
     t0 = time.perf_counter()
@@ -217,8 +223,6 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             trainer.train()
         trainer.save_checkpoint(run_dir / "checkpoint.pt")
     train_time = time.perf_counter() - t0
-    # closing a torchrl SerialEnv raises torch's thread count to its own default: back to ours
-    torch.set_num_threads(int(cfg.get("threads", 1)))
 
     metrics = evaluate_policy(
         cfg,

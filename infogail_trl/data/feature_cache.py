@@ -9,8 +9,11 @@ bytes and of everything that changes the features (architecture, cut, weights an
 crop, resize, flatten), so a changed file or trunk never reuses stale features.
 
 A cache is written under a temporary name and renamed when complete, with a ``checksum.json``
-of its files' SHA-256: a crash mid-write leaves no cache, and a damaged cache raises
-:class:`FeatureCacheError` (delete the folder to recompute) instead of giving wrong features.
+of its files' sizes and SHA-256 (one per 16 MiB piece, so that a load verifies the pieces in
+parallel threads; caches written with one SHA-256 per file are still read and verified): a
+crash mid-write leaves no cache, and a damaged cache raises :class:`FeatureCacheError` (delete
+the folder to recompute) instead of giving wrong features. Every load verifies every byte; the
+load that follows a write does not hash the files a second time.
 
 Example:
     >>> import tempfile, torch
@@ -37,6 +40,7 @@ import json
 import os
 import shutil
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +51,11 @@ __all__ = ["FeatureCacheError", "cached_features", "feature_cache_key", "file_sh
 
 _CHECKSUM = "checksum.json"
 _CHUNK = 1 << 20
+#: ``checksum.json`` format: the SHA-256 of each ``_HASH_CHUNK`` bytes of every file (format 1,
+#: a flat ``{file: sha256}``, is still verified)
+_FORMAT = 2
+_HASH_CHUNK = 16 << 20
+_MAX_HASH_THREADS = 8
 
 
 class FeatureCacheError(RuntimeError):
@@ -90,29 +99,86 @@ def feature_cache_key(demo_path: str | os.PathLike[str], transform: Any) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:24]
 
 
-def _folder_checksums(folder: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(folder)): file_sha256(p)
-        for p in sorted(folder.rglob("*"))
-        if p.is_file() and p.name != _CHECKSUM
+def _cache_files(folder: Path) -> list[Path]:
+    return [p for p in sorted(folder.rglob("*")) if p.is_file() and p.name != _CHECKSUM]
+
+
+def _piece_sha256(path: Path, offset: int, size: int) -> str:
+    with open(path, "rb") as f:  # reading and hashing release the GIL: threads run in parallel
+        f.seek(offset)
+        return hashlib.sha256(f.read(size)).hexdigest()
+
+
+def _hash_threads() -> int:
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, _MAX_HASH_THREADS))
+
+
+def _folder_checksums(folder: Path, *, chunk_bytes: int | None = None) -> dict[str, Any]:
+    """What ``checksum.json`` holds (format 2): each file's size and the SHA-256 of each of its
+    ``chunk_bytes`` pieces, hashed in parallel threads."""
+    chunk_bytes = _HASH_CHUNK if chunk_bytes is None else int(chunk_bytes)
+    sizes = {p: p.stat().st_size for p in _cache_files(folder)}
+    pieces = [(p, o) for p, size in sizes.items() for o in range(0, max(size, 1), chunk_bytes)]
+    threads = min(_hash_threads(), len(pieces))
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            digests = list(pool.map(lambda po: _piece_sha256(*po, chunk_bytes), pieces))
+    else:
+        digests = [_piece_sha256(p, o, chunk_bytes) for p, o in pieces]
+    files: dict[str, Any] = {
+        str(p.relative_to(folder)): {"size": size, "sha256": []} for p, size in sizes.items()
     }
+    for (p, _), digest in zip(pieces, digests, strict=True):
+        files[str(p.relative_to(folder))]["sha256"].append(digest)
+    return {"format": _FORMAT, "chunk_bytes": chunk_bytes, "files": files}
 
 
-def _load(folder: Path, demos: TensorDictBase, out_keys: list) -> TensorDict:
+def _verify(folder: Path) -> None:
+    """Raise :class:`FeatureCacheError` unless every file of ``folder`` is as ``checksum.json``
+    says (hashing every byte)."""
     checksum_file = folder / _CHECKSUM
     if not checksum_file.is_file():
         raise FeatureCacheError(
             f"{folder}: feature cache without {_CHECKSUM} (incomplete); delete the folder to "
             "recompute it"
         )
-    stored = json.loads(checksum_file.read_text())
-    found = _folder_checksums(folder)
-    if found != stored:
-        bad = sorted(k for k in set(stored) | set(found) if stored.get(k) != found.get(k))
+    try:
+        stored = json.loads(checksum_file.read_text())
+        if not isinstance(stored, dict):
+            raise TypeError(type(stored).__name__)
+        if "format" not in stored:  # format 1: {file: SHA-256 of the whole file}
+            stored_files = stored
+            found_files: dict[str, Any] = {
+                str(p.relative_to(folder)): file_sha256(p) for p in _cache_files(folder)
+            }
+        elif stored["format"] == _FORMAT:
+            stored_files = dict(stored["files"])
+            found_files = _folder_checksums(folder, chunk_bytes=int(stored["chunk_bytes"]))["files"]
+        else:
+            raise ValueError(f"unknown format {stored['format']!r}")
+    except (ValueError, KeyError, TypeError) as err:  # JSONDecodeError is a ValueError
+        raise FeatureCacheError(
+            f"{folder}: feature cache with a damaged {_CHECKSUM} ({err}); delete the folder to "
+            "recompute it"
+        ) from err
+    if found_files != stored_files:
+        keys = set(stored_files) | set(found_files)
+        bad = sorted(k for k in keys if stored_files.get(k) != found_files.get(k))
         raise FeatureCacheError(
             f"{folder}: feature cache damaged (files differing from {_CHECKSUM}: {bad}); delete "
             "the folder to recompute it"
         )
+
+
+def _load(
+    folder: Path, demos: TensorDictBase, out_keys: list, *, verify: bool = True
+) -> TensorDict:
+    if verify:
+        _verify(folder)
     features = TensorDict.load_memmap(folder)
     if features.batch_size != demos.batch_size or any(k not in features for k in out_keys):
         raise FeatureCacheError(
@@ -161,11 +227,13 @@ def cached_features(
         (tmp / _CHECKSUM).write_text(json.dumps(_folder_checksums(tmp), sort_keys=True))
         try:
             os.rename(tmp, folder)
+            written = True  # hashed just now: not hashed again
         except OSError:  # another process finished the same cache first
             if not folder.exists():
                 raise
             shutil.rmtree(tmp, ignore_errors=True)
+            written = False
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return _load(folder, demos, out_keys)
+    return _load(folder, demos, out_keys, verify=not written)

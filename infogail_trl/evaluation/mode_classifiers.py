@@ -294,6 +294,28 @@ class FittedClassifier:
 
 
 # ------------------------------------------------------------------------------ unsupervised
+def _cluster_classifier(
+    name: str,
+    project: Any,
+    train: TensorDictBase,
+    *,
+    num_modes: int,
+    seed: int,
+    n_init: int,
+    features: PairFeatures,
+) -> FittedClassifier:
+    """Fit ``project`` (an unfitted scikit-learn transformer) on ``train``'s flat features, then
+    ``KMeans(num_modes, n_init, random_state=seed)`` on the projection; predicts through both."""
+    from sklearn.cluster import KMeans
+
+    x = features.flat(train)
+    project = project.fit(x)
+    km = KMeans(n_clusters=num_modes, n_init=n_init, random_state=seed).fit(project.transform(x))
+    return FittedClassifier(
+        name, num_modes, lambda td: km.predict(project.transform(features.flat(td)))
+    )
+
+
 def fit_kmeans(
     train: TensorDictBase,
     *,
@@ -316,14 +338,16 @@ def fit_kmeans(
         >>> p = km.predict(td).tolist(); p[:3] == [p[0]] * 3 and p[3:] == [1 - p[0]] * 3
         True
     """
-    from sklearn.cluster import KMeans
     from sklearn.preprocessing import StandardScaler
 
-    x = features.flat(train)
-    scaler = StandardScaler().fit(x)
-    km = KMeans(n_clusters=num_modes, n_init=n_init, random_state=seed).fit(scaler.transform(x))
-    return FittedClassifier(
-        "kmeans", num_modes, lambda td: km.predict(scaler.transform(features.flat(td)))
+    return _cluster_classifier(
+        "kmeans",
+        StandardScaler(),
+        train,
+        num_modes=num_modes,
+        seed=seed,
+        n_init=n_init,
+        features=features,
     )
 
 
@@ -353,18 +377,15 @@ def fit_pca_clusters(
         >>> p[:3] == [p[0]] * 3 and p[3:] == [1 - p[0]] * 3
         True
     """
-    from sklearn.cluster import KMeans
     from sklearn.decomposition import PCA
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    x = features.flat(train)
     project = make_pipeline(
         StandardScaler(), PCA(n_components=max(num_modes - 1, 1), random_state=seed)
-    ).fit(x)
-    km = KMeans(n_clusters=num_modes, n_init=n_init, random_state=seed).fit(project.transform(x))
-    return FittedClassifier(
-        "pca", num_modes, lambda td: km.predict(project.transform(features.flat(td)))
+    )
+    return _cluster_classifier(
+        "pca", project, train, num_modes=num_modes, seed=seed, n_init=n_init, features=features
     )
 
 

@@ -122,8 +122,8 @@ def _mlp(widths: Sequence[int], act: type[nn.Module]) -> list[nn.Module]:
 class Body(nn.Module):
     """The input side shared by the bodies: shape checks, uint8 scaling, the conv trunk.
 
-    Subclasses build ``self.trunk`` (:func:`conv_trunk`) and implement ``forward(state,
-    *vectors)`` with :meth:`encode`.
+    Subclasses call :meth:`_setup` first (it builds ``self.trunk``, :func:`conv_trunk`), then
+    their own layers, and implement ``forward(state, *vectors)`` with :meth:`encode`.
     """
 
     state_shape: tuple[int, ...]
@@ -131,7 +131,19 @@ class Body(nn.Module):
     out_dim: int
     trunk: nn.Module
 
-    def _setup(self, state_shape: Sequence[int], extra_dims: Sequence[int], out_dim: int) -> None:
+    def _setup(
+        self,
+        state_shape: Sequence[int],
+        extra_dims: Sequence[int],
+        out_dim: int,
+        *,
+        conv_channels: Sequence[int],
+        conv_strides: Sequence[int],
+        kernel_size: int,
+        activation: str,
+    ) -> tuple[int, Callable[[], nn.Module]]:
+        """Check and store the shapes, build ``self.trunk``; returns ``(trunk output size,
+        activation class)`` for the subclass's layers."""
         state_shape = tuple(int(s) for s in state_shape)
         name = type(self).__name__
         if len(state_shape) not in (1, 3):
@@ -139,6 +151,15 @@ class Body(nn.Module):
         self.state_shape = state_shape
         self.extra_dims = tuple(int(d) for d in extra_dims)
         self.out_dim = int(out_dim)
+        act = activation_class(activation)
+        self.trunk, trunk_dim = conv_trunk(
+            self.state_shape,
+            conv_channels=conv_channels,
+            conv_strides=conv_strides,
+            kernel_size=kernel_size,
+            activation=activation,
+        )
+        return trunk_dim, act
 
     def encode(
         self, state: torch.Tensor, vectors: Sequence[torch.Tensor]
@@ -202,12 +223,10 @@ class StateBody(Body):
         activation: str = "tanh",
     ) -> None:
         super().__init__()
-        self._setup(state_shape, extra_dims, out_dim)
-        if len(conv_channels) != len(conv_strides):
-            raise ValueError("StateBody: conv_channels and conv_strides must have the same length")
-        act = activation_class(activation)
-        self.trunk, trunk_dim = conv_trunk(
-            self.state_shape,
+        trunk_dim, act = self._setup(
+            state_shape,
+            extra_dims,
+            out_dim,
             conv_channels=conv_channels,
             conv_strides=conv_strides,
             kernel_size=kernel_size,
@@ -267,16 +286,16 @@ class AdditiveCodeBody(Body):
         activation: str = "leaky_relu",
     ) -> None:
         super().__init__()
-        self._setup(state_shape, extra_dims, out_dim)
-        if not self.extra_dims:
+        if not extra_dims:
             raise ValueError(
                 "AdditiveCodeBody: needs at least one extra input (the code, added in last)"
             )
         if len(hidden) < 1:
             raise ValueError("AdditiveCodeBody: hidden needs at least one width (the code's)")
-        act = activation_class(activation)
-        self.trunk, trunk_dim = conv_trunk(
-            self.state_shape,
+        trunk_dim, act = self._setup(
+            state_shape,
+            extra_dims,
+            out_dim,
             conv_channels=conv_channels,
             conv_strides=conv_strides,
             kernel_size=kernel_size,

@@ -602,6 +602,7 @@ def trpo_step(
     backtracks: int = 10,
     backtrack_ratio: float = 0.5,
     accept_ratio: float = 0.1,
+    fisher_stride: int = 1,
 ) -> dict[str, float]:
     """One TRPO update of ``loss.actor_network``'s parameters, in place, on ``batch``.
 
@@ -614,6 +615,11 @@ def trpo_step(
        the surrogate improves, and the improvement is at least ``accept_ratio`` times the
        linear prediction ``g . step`` (as in Schulman's implementation). When none is accepted
        the parameters are restored exactly.
+
+    ``fisher_stride`` > 1 computes the Fisher-vector products of step 2 on every
+    ``fisher_stride``-th sample of the (flattened) batch, as OpenAI baselines' TRPO does with 5:
+    the conjugate gradient's cost falls by that factor while the gradient, the step size and the
+    line search's KL still use the whole batch.
 
     Only the actor's trainable parameters change; a value network is never touched, and no
     ``.grad`` is written.
@@ -648,6 +654,7 @@ def trpo_step(
         ("backtracks", backtracks, backtracks >= 1, ">= 1"),
         ("backtrack_ratio", backtrack_ratio, 0 < backtrack_ratio < 1, "in (0, 1)"),
         ("accept_ratio", accept_ratio, accept_ratio >= 0, ">= 0"),
+        ("fisher_stride", fisher_stride, fisher_stride >= 1, ">= 1"),
     ):
         if not ok:
             raise ValueError(f"trpo_step: {name} must be {expected}, got {value}.")
@@ -682,7 +689,17 @@ def trpo_step(
         )
         if grad_norm == 0.0 or not math.isfinite(grad_norm):
             return {**rejected, "grad_norm": grad_norm}
-        step_dir, quad = _natural_direction(loss, fixed, policy, params, grad, damping, cg_iters)
+        if fisher_stride > 1:
+            # the Fisher matrix estimated on a strided subsample of the batch
+            sample = batch.reshape(-1)[::fisher_stride]
+            fisher_fixed = loss._fixed_terms(sample)
+            fisher_policy = loss._policy_terms(sample, fisher_fixed)
+        else:
+            fisher_fixed, fisher_policy = fixed, policy
+        step_dir, quad = _natural_direction(
+            loss, fisher_fixed, fisher_policy, params, grad, damping, cg_iters
+        )
+        del fisher_fixed, fisher_policy
         del policy, gain, entropy, surrogate  # free the graphs before the line search
         if not (quad > 0 and math.isfinite(quad)):
             return {**rejected, "grad_norm": grad_norm}

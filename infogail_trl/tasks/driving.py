@@ -40,11 +40,10 @@ from torchrl.envs import (
     Compose,
     EnvBase,
     Resize,
-    SerialEnv,
     Transform,
     TransformedEnv,
 )
-from torchrl.envs.libs.gym import GymEnv
+from torchrl.envs.libs.gym import GymEnv, GymWrapper
 from torchvision.transforms.v2.functional import resize_image
 
 from infogail_trl.data import DemoWriter, Recorder, RecorderOption, register_recorder
@@ -126,16 +125,40 @@ def _transform_list(small_size: int) -> list[Transform]:
     return [FrameResize(size, size, in_keys=["pixels"], out_keys=["pixels_small"])]
 
 
-def _gym_env(gym_id: str, config: Mapping[str, Any], device: Any = None) -> GymEnv:
-    """One scenario as torchrl's ``GymEnv`` (module level: picklable for ``ParallelEnv``)."""
+def _check_layout(gym_id: str, config: Mapping[str, Any]) -> None:
     layout = dict(config.get("observation") or {}).get("layout", "CHW")
     if layout != "CHW":
         raise ValueError(
             f"driving env {gym_id}: config['observation']['layout'] must be 'CHW' here (the "
             f"transforms, networks and demonstration files read [3, H, W] frames), got {layout!r}"
         )
+
+
+def _gym_env(gym_id: str, config: Mapping[str, Any], device: Any = None) -> GymEnv:
+    """One scenario as torchrl's ``GymEnv`` (module level: picklable for ``ParallelEnv``)."""
+    _check_layout(gym_id, config)
     register_driving_envs()
     return GymEnv(gym_id, config=dict(config), device=device)
+
+
+def _vector_env(
+    gym_id: str, config: Mapping[str, Any], num_envs: int, device: Any = None
+) -> GymWrapper:
+    """``num_envs`` copies of one scenario stepped by gymnasium's ``SyncVectorEnv`` in this
+    process, wrapped by torchrl's ``GymWrapper``: the batch is converted to a TensorDict once
+    per step, where a ``SerialEnv`` converts each env's step (bench/driving.py measures both).
+    ``AutoresetMode.DISABLED`` resets as torchrl does: only the envs that ``_reset`` names."""
+    import gymnasium as gym
+
+    if int(num_envs) < 1:
+        raise ValueError(f"driving env {gym_id}: the env batch must be >= 1, got {num_envs}")
+    _check_layout(gym_id, config)
+    register_driving_envs()
+    make = partial(gym.make, gym_id, config=dict(config))
+    vector = gym.vector.SyncVectorEnv(
+        [make] * int(num_envs), autoreset_mode=gym.vector.AutoresetMode.DISABLED
+    )
+    return GymWrapper(vector, device=device)
 
 
 def make_driving_env(
@@ -147,28 +170,26 @@ def make_driving_env(
     batch_size: int | None = None,
     device: torch.device | str | None = None,
 ) -> TransformedEnv:
-    """A driving scenario as a torchrl env: ``GymEnv`` (``SerialEnv`` of ``batch_size``) +
-    :func:`driving_transforms`.
+    """A driving scenario as a torchrl env: ``GymEnv`` (or a ``GymWrapper`` of a gymnasium
+    vector env of ``batch_size``) + :func:`driving_transforms`.
 
     Args:
         scenario: ``"pass"``, ``"turn"`` or ``"traffic"``.
         config: the highway-env config overrides (``gym.make(id, config=...)``).
         seed: seeds the env (``set_seed``); ``None``: unseeded.
         small_size: side of ``pixels_small``.
-        batch_size: ``None``: one unbatched ``GymEnv``; ``n``: a ``SerialEnv`` of ``n``.
+        batch_size: ``None``: one unbatched ``GymEnv``; ``n``: ``n`` envs in gymnasium's
+            ``SyncVectorEnv`` through torchrl's ``GymWrapper`` (batch ``[n]``).
         device: where the env's tensors are.
     """
     if scenario not in GYM_IDS:
         raise ValueError(
             f"make_driving_env: unknown scenario {scenario!r}; known: {sorted(GYM_IDS)}"
         )
-    make = partial(_gym_env, GYM_IDS[scenario], dict(config or {}))
     if batch_size is None:
-        base: EnvBase = make(device)
+        base: EnvBase = _gym_env(GYM_IDS[scenario], dict(config or {}), device)
     else:
-        if int(batch_size) < 1:
-            raise ValueError(f"make_driving_env: batch_size must be >= 1, got {batch_size}")
-        base = SerialEnv(int(batch_size), make, device=device)
+        base = _vector_env(GYM_IDS[scenario], dict(config or {}), int(batch_size), device)
     if seed is not None:
         base.set_seed(int(seed))
     return TransformedEnv(base, driving_transforms(small_size=small_size))
@@ -219,6 +240,13 @@ class DrivingTask(Task):
         ``null``: random init with ``seed``), ``resize`` ``[H, W]``, ``crop``, ``batch_size``;
         ``null``: the policy reads ``pixels`` itself.
         """
+        spec = self._features_spec()
+        if spec is None:
+            return None
+        return ResNetFeatures(in_keys=["pixels"], out_keys=["features"], **spec)
+
+    def _features_spec(self) -> dict[str, Any] | None:
+        """The checked ``features`` options (``resize`` and ``crop`` as tuples), or ``None``."""
         spec = self.config.get("features")
         if not spec:
             return None
@@ -232,15 +260,22 @@ class DrivingTask(Task):
         for key in ("resize", "crop"):
             if spec.get(key) is not None:
                 spec[key] = tuple(int(v) for v in spec[key])
-        return ResNetFeatures(in_keys=["pixels"], out_keys=["features"], **spec)
+        return spec
 
     @property
     def feature_shape(self) -> tuple[int, ...] | None:
-        """Shape of ``features`` per step (``None`` without a trunk), computed once."""
+        """Shape of ``features`` per step (``None`` without a trunk), computed once.
+
+        From shapes alone: the same trunk built on the ``meta`` device without its weights (the
+        shape does not depend on them), so no weights are loaded or drawn and torch's global
+        RNG is left as it was.
+        """
         if not self.config.get("features"):
             return None
         if getattr(self, "_feature_shape", None) is None:
-            transform = self.features_transform()
+            spec = {**self._features_spec(), "weights": None, "seed": 0}
+            with torch.device("meta"):
+                transform = ResNetFeatures(in_keys=["pixels"], out_keys=["features"], **spec)
             self._feature_shape = tuple(transform.feature_shape(self.frame_shape))
         return self._feature_shape
 
@@ -260,9 +295,9 @@ class DrivingTask(Task):
     def make_base_env(
         self, *, batch_size: int, seed: int, device: torch.device | str | None = None
     ) -> EnvBase:
-        """``SerialEnv`` of ``batch_size`` ``GymEnv``s (``[3, H, W]`` frames), seeded."""
-        make = partial(_gym_env, GYM_IDS[self.scenario], self.gym_config())
-        env = SerialEnv(int(batch_size), make, device=device)
+        """``batch_size`` envs of the scenario (``[3, H, W]`` frames) in one gymnasium
+        ``SyncVectorEnv`` wrapped by torchrl's ``GymWrapper``, seeded."""
+        env = _vector_env(GYM_IDS[self.scenario], self.gym_config(), int(batch_size), device)
         env.set_seed(int(seed))
         return env
 

@@ -166,3 +166,67 @@ def test_bad_arguments_raise(demo_file, trunk, tmp_path):
     with pytest.raises(FileNotFoundError):
         cached_features(demos, trunk, demo_path=tmp_path / "missing.mcap")
     assert not any(Path(f"{demo_file}.features").glob("*"))
+
+
+def test_every_piece_of_a_file_is_verified(demo_file, trunk, monkeypatch):
+    monkeypatch.setattr(feature_cache, "_HASH_CHUNK", 4096)  # many pieces, hashed in threads
+    demos = load_demos(demo_file)
+    cached_features(demos, trunk, demo_path=demo_file)
+    folder = _only_cache_folder(Path(f"{demo_file}.features"))
+    stored = json.loads((folder / "checksum.json").read_text())
+    memmap = folder / "features.memmap"
+    size = memmap.stat().st_size
+    assert stored["format"] == 2 and stored["chunk_bytes"] == 4096
+    assert stored["files"]["features.memmap"]["size"] == size
+    assert len(stored["files"]["features.memmap"]["sha256"]) == -(-size // 4096) > 2
+    data = bytearray(memmap.read_bytes())
+    data[-1] ^= 0x01  # one bit of the last piece
+    memmap.write_bytes(bytes(data))
+    with pytest.raises(FeatureCacheError, match=r"damaged .*features\.memmap"):
+        cached_features(demos, trunk, demo_path=demo_file)
+    memmap.write_bytes(bytes(data[:-1]))  # truncated
+    with pytest.raises(FeatureCacheError, match=r"damaged .*features\.memmap"):
+        cached_features(demos, trunk, demo_path=demo_file)
+
+
+def test_a_cache_is_hashed_once_when_written_and_at_every_load(demo_file, trunk, monkeypatch):
+    calls = []
+    checksums = feature_cache._folder_checksums
+    monkeypatch.setattr(
+        feature_cache, "_folder_checksums", lambda *a, **k: calls.append(1) or checksums(*a, **k)
+    )
+    demos = load_demos(demo_file)
+    first = cached_features(demos, trunk, demo_path=demo_file)
+    assert len(calls) == 1  # written, not hashed again to be read back
+    again = cached_features(demos, trunk, demo_path=demo_file)
+    assert len(calls) == 2 and torch.equal(again["features"], first["features"])
+
+
+def test_a_cache_with_one_checksum_per_file_is_still_verified(demo_file, trunk):
+    demos = load_demos(demo_file)
+    first = cached_features(demos, trunk, demo_path=demo_file)
+    folder = _only_cache_folder(Path(f"{demo_file}.features"))
+    format1 = {
+        p.name: feature_cache.file_sha256(p) for p in folder.iterdir() if p.name != "checksum.json"
+    }
+    (folder / "checksum.json").write_text(json.dumps(format1))
+    assert torch.equal(
+        cached_features(demos, trunk, demo_path=demo_file)["features"], first["features"]
+    )
+    memmap = folder / "features.memmap"
+    data = bytearray(memmap.read_bytes())
+    data[len(data) // 3] ^= 0x10
+    memmap.write_bytes(bytes(data))
+    with pytest.raises(FeatureCacheError, match=r"damaged .*features\.memmap"):
+        cached_features(demos, trunk, demo_path=demo_file)
+
+
+@pytest.mark.parametrize("text", ["{not json", "[]", '{"format": 3}', '{"format": 2}'])
+def test_a_damaged_checksum_file_raises(demo_file, trunk, text):
+    demos = load_demos(demo_file)
+    cached_features(demos, trunk, demo_path=demo_file)
+    folder = _only_cache_folder(Path(f"{demo_file}.features"))
+    (folder / "checksum.json").write_text(text)
+    with pytest.raises(FeatureCacheError, match="damaged checksum.json") as err:
+        cached_features(demos, trunk, demo_path=demo_file)
+    assert str(folder) in str(err.value)

@@ -148,6 +148,50 @@ def test_check_env_specs_gymenv_and_transforms(scenario):
     env.close()
 
 
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_env_batch_is_one_gymnasium_vector_env(scenario):
+    from torchrl.envs.libs.gym import GymWrapper
+
+    env = make_driving_env(scenario, config={**SMALL, "vehicles_count": 5}, seed=0, batch_size=3)
+    assert env.batch_size == (3,)
+    assert isinstance(env.base_env, GymWrapper)
+    assert isinstance(env.base_env._env, gym.vector.SyncVectorEnv)
+    check_env_specs(env)
+    td = env.rollout(3, break_when_any_done=False)
+    assert td["pixels"].shape == (3, 3, 3, 40, 64) and td["pixels_small"].shape[-3:] == (3, 50, 50)
+    env.close()
+
+
+def _batch_rollout(seed: int, actions: torch.Tensor, steps: int) -> tuple[list, list]:
+    """``(ego before each step, done of each step)`` of a batch of 2 pass envs."""
+    env = make_driving_env("pass", config=SMALL, seed=seed, batch_size=2)
+    td, egos, dones = env.reset(), [], []
+    for _ in range(steps):
+        egos.append(td["ego"].clone())
+        td["action"] = actions
+        step, td = env.step_and_maybe_reset(td)
+        dones.append(step["next", "done"].squeeze(-1).clone())
+    env.close()
+    return egos, dones
+
+
+def test_env_batch_resets_only_the_env_that_ended_and_seeds_reproduce():
+    # env 0 steers off the road, env 1 brakes in its lane
+    actions = torch.tensor([[0.0, 1.0], [-0.3, 0.0]])
+    egos, dones = _batch_rollout(3, actions, 12)
+    ended = next(t for t, d in enumerate(dones) if d.any())
+    assert dones[ended].tolist() == [True, False]
+    after, before = egos[ended + 1], egos[ended]
+    start = egos[0][0, :2]
+    assert torch.allclose(after[0, :2], start, atol=1.0)  # env 0 back at a start
+    assert after[1, 0] > before[1, 0]  # env 1 drove on from where it was
+    assert after[1, 0] > start[0] + 5.0
+    again, _ = _batch_rollout(3, actions, 12)
+    other, _ = _batch_rollout(4, actions, 12)
+    assert all(torch.equal(a, b) for a, b in zip(egos, again, strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(egos, other, strict=True))
+
+
 def _parallel_worker(scenario: str):
     return make_driving_env(scenario, config={**SMALL, "vehicles_count": 5})
 

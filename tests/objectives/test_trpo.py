@@ -292,6 +292,42 @@ def test_trpo_learns_continuous_bandit(kind):
     assert end > 0.5 * start  # rewards are negative: the regret at least halves
 
 
+@pytest.mark.parametrize("kind", ["independent", "tanh"])
+def test_fisher_stride_estimates_the_fisher_on_a_subsample(kind):
+    actor = make_actor(kind)
+    batch = with_advantage(actor, n=512)
+    full = copy.deepcopy(actor)
+    trpo_step(TRPOLoss(full), batch, max_kl=0.01)
+    loss = TRPOLoss(actor)
+    before = -loss(batch)["loss_objective"].item()
+    stats = trpo_step(loss, batch, max_kl=0.01, fisher_stride=5)
+    # another Fisher matrix, another step; still inside the trust region (measured on the whole
+    # batch) and improving
+    assert not torch.allclose(flat_params(full), flat_params(actor), atol=1e-6)
+    assert stats["accepted"] == 1.0
+    out = loss(batch)
+    assert 0 < out["kl"].item() <= 0.01 * (1 + 1e-4)
+    assert -out["loss_objective"].item() > before
+
+
+def test_fisher_stride_on_a_batch_of_episodes():
+    # a [envs, time] batch is flattened before it is strided
+    actor = make_actor("independent")
+    batch = with_advantage(actor, n=240).reshape(4, 60)
+    stats = trpo_step(TRPOLoss(actor), batch, max_kl=0.01, fisher_stride=7)
+    assert stats["accepted"] == 1.0 and 0 < stats["kl"] <= 0.01
+
+
+def test_trpo_with_fisher_stride_learns_continuous_bandit():
+    actor = make_actor("independent", hidden=32)
+    loss = TRPOLoss(actor)
+    start = bandit_reward(collect(actor, 2048, seed=1000)).mean().item()
+    for it in range(20):
+        trpo_step(loss, with_advantage(actor, n=512, seed=it), max_kl=0.05, fisher_stride=5)
+    end = bandit_reward(collect(actor, 2048, seed=1000)).mean().item()
+    assert end > 0.5 * start  # rewards are negative: the regret at least halves
+
+
 # --------------------------------------------------------------------------------------------
 # helpers: conjugate gradient, Fisher-vector product
 
@@ -422,6 +458,7 @@ def test_bad_arguments_are_named():
         ({"backtracks": 0}, "backtracks"),
         ({"backtrack_ratio": 1.0}, "backtrack_ratio"),
         ({"accept_ratio": -0.1}, "accept_ratio"),
+        ({"fisher_stride": 0}, "fisher_stride"),
     ):
         with pytest.raises(ValueError, match=name):
             trpo_step(loss, batch, **kwargs)

@@ -115,7 +115,8 @@ def test_infogail_record_writes_viewable_successful_demos(tmp_path, capsys):
 def test_mode_metrics_of_random_rollouts_count_crashes_and_no_mode():
     task = load_task(_env_config("turn", frame={"width": 32, "height": 16}, horizon=40))
     env = task.make_env(batch_size=2, seed=0, latent=make_latent({"dim": 2}, seed=0))
-    rollout = env.rollout(40, break_when_any_done=False)  # random steering: off the road
+    steer = torch.tensor([[0.0, 1.0], [0.0, -1.0]])  # full steering, right and left: off the road
+    rollout = env.rollout(40, lambda td: td.set("action", steer), break_when_any_done=False)
     rollout.set("code_index", rollout["latent"].argmax(-1))
     metrics = task.mode_metrics(rollout, rollout["code_index"][:, 0], 2)
     assert metrics["crash_rate"] == 1.0 and metrics["trajectory_mode"] == [-1, -1]

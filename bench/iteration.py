@@ -38,7 +38,6 @@ import torch
 
 from infogail_trl.cli.reproduce import PROFILES, TASKS, compose_run_config
 from infogail_trl.experiment import build_trainer
-from infogail_trl.objectives.trpo import trpo_step
 from infogail_trl.transforms.resnet_features import ResNetFeatures
 
 STEPS = ("collect", "critic", "posterior", "rewards", "policy")
@@ -78,22 +77,12 @@ def time_trpo(trainer, *, strides: Sequence[int], repeats: int = 2) -> dict[int,
         trainer.gae(batch)
     flat = batch.reshape(-1)
     start = copy.deepcopy(trainer.policy.state_dict())
-    c = trainer.config
     seconds: dict[int, list[float]] = {s: [] for s in strides}
     for _ in range(repeats):
         for stride in strides:
             trainer.policy.load_state_dict(start)
             t0 = time.perf_counter()
-            trpo_step(
-                trainer.trpo_loss,
-                flat,
-                max_kl=c.max_kl,
-                damping=c.cg_damping,
-                cg_iters=c.cg_iters,
-                backtracks=c.line_search_steps,
-                backtrack_ratio=c.line_search_ratio,
-                fisher_stride=stride,
-            )
+            trainer.trpo_update(flat, fisher_stride=stride)
             seconds[stride].append(time.perf_counter() - t0)
     trainer.policy.load_state_dict(start)
     return {s: statistics.median(v) for s, v in seconds.items()}

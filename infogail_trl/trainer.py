@@ -605,19 +605,27 @@ class InfoGAILTrainer:
             stats = self._ppo_epochs(flat)
             self.collector.update_policy_weights_()
             return stats
-        stats = trpo_step(
-            self.trpo_loss,
-            flat,
-            max_kl=self.config.max_kl,
-            damping=self.config.cg_damping,
-            cg_iters=self.config.cg_iters,
-            backtracks=self.config.line_search_steps,
-            backtrack_ratio=self.config.line_search_ratio,
-            fisher_stride=self.config.fisher_stride,
-        )
+        stats = self.trpo_update(flat)
         stats.update(self.update_value(flat))
         self.collector.update_policy_weights_()
         return stats
+
+    def trpo_update(
+        self, flat: TensorDictBase, *, fisher_stride: int | None = None
+    ) -> dict[str, float]:
+        """One TRPO step of the policy on a flat batch with advantages, as configured
+        (``fisher_stride``: the config's unless given)."""
+        c = self.config
+        return trpo_step(
+            self.trpo_loss,
+            flat,
+            max_kl=c.max_kl,
+            damping=c.cg_damping,
+            cg_iters=c.cg_iters,
+            backtracks=c.line_search_steps,
+            backtrack_ratio=c.line_search_ratio,
+            fisher_stride=c.fisher_stride if fisher_stride is None else int(fisher_stride),
+        )
 
     def update_value(self, flat: TensorDictBase) -> dict[str, float]:
         """Regress V(s, c) on the GAE value targets."""

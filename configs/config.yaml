@@ -3,6 +3,8 @@
 defaults:
   - env: circles
   - algo: infogail
+  # lambda0 x the env's own reward (paper, section 3.2): none | lane_speed (traffic)
+  - reward_augmentation: none
   - policy_opt: trpo
   - collector: single
   - model: mlp
@@ -11,6 +13,9 @@ defaults:
   # compute budget of a visual experiment, applied after it: quick (tests), cpu (this 2-core
   # machine), faithful (the authors' trunk and steps, for a GPU); null: the experiment's own
   - profile: null
+  # a profile's cuts for one task, where it needs its own (configs/budget/<profile>_<env>.yaml,
+  # e.g. cpu_traffic: fewer envs and iterations for the 500-step traffic episodes)
+  - optional budget: ${profile}_${env}
 
 name: ${env.name}_${algo.name}
 seed: 0
@@ -39,6 +44,9 @@ eval:
   # sampled rollouts: a code that does not select a mode shows as a mixture (code consistency)
   deterministic: false
   rollouts_during_training: false
+  # evaluation envs are seeded with seed + seed_offset (training envs with seed, seed + 1, ...):
+  # a large offset evaluates on scenarios no training episode started from
+  seed_offset: 0
 
 logger:
   backend: csv   # csv | tensorboard | none

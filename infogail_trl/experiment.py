@@ -405,6 +405,7 @@ def build_trainer(
         collector=collector,
         device=device,
         can_terminate=task.can_terminate,
+        rollout_metrics=task.rollout_metrics,
     )
 
 
@@ -425,7 +426,8 @@ def evaluate_policy(
 ) -> dict[str, Any]:
     """Posterior accuracy on ``expert`` and the task's per-code rollout metrics (``cfg.eval``).
 
-    ``eval.episodes_per_code`` rollouts per code of ``env.horizon`` steps, seeded with ``seed``;
+    ``eval.episodes_per_code`` rollouts per code of ``env.horizon`` steps, seeded with ``seed +
+    eval.seed_offset`` (an offset far from the training envs' seeds: held-out scenarios);
     actions are sampled (``eval.deterministic=false``, the default): a code that does not select
     a mode then shows as a mixture of modes, which is what code consistency measures.
     ``return_trajectories=True`` adds ``"trajectories"``: what
@@ -445,7 +447,7 @@ def evaluate_policy(
         mode_metrics=task.mode_metrics,
         episodes_per_code=int(settings.get("episodes_per_code", 30)),
         steps=task.horizon,
-        seed=int(cfg.get("seed", 0)),
+        seed=int(cfg.get("seed", 0)) + int(settings.get("seed_offset", 0)),
         deterministic=bool(settings.get("deterministic", False)),
         return_rollout=return_trajectories,
     )

@@ -228,6 +228,9 @@ class InfoGAILTrainer:
         can_terminate: whether the task's episodes can end before the horizon (crash, off-road);
             then ``config.termination`` must say how the reward handles it (not ``"forbid"``).
         device: where networks, losses and samples live (None: ``config.device``).
+        rollout_metrics: ``fn(batch) -> {name: float}`` on each collected batch (e.g. a task's
+            :meth:`~infogail_trl.tasks.Task.rollout_metrics`: distance driven), logged as
+            ``rollout/<name>`` every iteration: a learning curve without extra rollouts.
 
     Exact resume (:meth:`load_checkpoint`) holds with the default single-process collector; the
     RNG states of a multi-process collector's workers are not in the checkpoint.
@@ -275,6 +278,7 @@ class InfoGAILTrainer:
         collector: BaseCollector | None = None,
         device: torch.device | str | None = None,
         can_terminate: bool = False,
+        rollout_metrics: Callable[[TensorDictBase], dict[str, float]] | None = None,
     ) -> None:
         config.validate()
         if can_terminate and config.termination == "forbid":
@@ -292,6 +296,7 @@ class InfoGAILTrainer:
         self.logger = logger
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.evaluate_fn = evaluate_fn
+        self.rollout_metrics = rollout_metrics
         self.iteration = 0
         self.frames = 0
         #: wall seconds of each step of the last iteration (collect, critic, posterior, ...)
@@ -526,6 +531,12 @@ class InfoGAILTrainer:
                 )
         return batch
 
+    def rollout_stats(self, batch: TensorDictBase) -> dict[str, float]:
+        """``rollout/<name>`` of the ``rollout_metrics`` of the collected batch (none without)."""
+        if self.rollout_metrics is None:
+            return {}
+        return {f"rollout/{k}": float(v) for k, v in self.rollout_metrics(batch).items()}
+
     def extend_generated(self, batch: TensorDictBase) -> None:
         """Add the keys D and Q read (:attr:`generated_keys`) of ``batch`` to the buffer.
 
@@ -661,8 +672,8 @@ class InfoGAILTrainer:
         self.step_times.clear()
         batch = self.collect()
         self._run_hooks("after_collect", batch)
+        stats = self.rollout_stats(batch)
         self.extend_generated(batch)
-        stats: dict[str, float] = {}
         stats.update(self.update_critic())
         stats.update(self.update_posterior())
         stats.update(self.compute_rewards(batch))

@@ -5,22 +5,28 @@ from __future__ import annotations
 import json
 import re
 
+import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
 from infogail_trl.cli import reproduce
 
 TABLE1_ROWS = ("Chance", "K-means", "PCA", "InfoGAIL (Q)", "SVM", "CNN")
 
 
-@pytest.fixture(scope="module")
-def reproduced(tmp_path_factory):
-    """One quick reproduction of pass (seed 0: InfoGAIL, GAIL, BC), demos recorded on the way."""
-    root = tmp_path_factory.mktemp("reproduce")
+def _quick_reproduction(root, task: str):
+    """``infogail-reproduce --profile quick --tasks <task> --seeds 0`` under ``root``."""
     out, data = root / "out", root / "data"
-    argv = ["--profile", "quick", "--tasks", "pass", "--seeds", "0"]
+    argv = ["--profile", "quick", "--tasks", task, "--seeds", "0"]
     argv += ["--out", str(out), "--data-root", str(data)]
     assert reproduce.main(argv) == 0
     return out, data, argv
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    """One quick reproduction of pass (seed 0: InfoGAIL, GAIL, BC), demos recorded on the way."""
+    return _quick_reproduction(tmp_path_factory.mktemp("reproduce"), "pass")
 
 
 def _results(out):
@@ -176,3 +182,127 @@ def test_results_only_writes_the_complete_runs_and_lists_the_missing(
     # nothing complete: an error, not an empty page
     empty = ["--profile", "quick", "--tasks", "turn", "--seeds", "0", "--out", str(copy)]
     assert reproduce.main([*empty, "--data-root", str(data), "--results-only"]) == 2
+
+
+@pytest.fixture(scope="module")
+def reproduced_traffic(tmp_path_factory):
+    """One quick reproduction of traffic's Table 2 (seed 0: every row), demos recorded."""
+    return _quick_reproduction(tmp_path_factory.mktemp("reproduce_traffic"), "traffic")
+
+
+def test_traffic_trains_every_row_of_table2_on_heldout_scenarios(reproduced_traffic):
+    out, data, _ = reproduced_traffic
+    assert [p.name for p in (data / "data" / "demos").glob("*.mcap")] == ["traffic_e3_h20_s0.mcap"]
+    configs = {}
+    for row in reproduce.TABLE2_ROWS:
+        run = out / "runs" / f"traffic_{row}" / "seed0"
+        metrics = json.loads((run / "metrics.json").read_text())
+        assert metrics["iterations"] == (0 if row == "bc" else 2) and metrics["num_codes"] == 1
+        # evaluated on held-out scenarios: 2 episodes, env seeds 1000000 + i
+        assert metrics["eval_seed"] == 1_000_000 and len(metrics["distances"]) == 2
+        assert metrics["mean_distance"] == pytest.approx(np.mean(metrics["distances"]), abs=0.01)
+        configs[row] = OmegaConf.load(run / "config.yaml")
+        if row != "bc":  # the learning curve: one distance per iteration
+            curve = run / "logs" / "scalars" / "rollout" / "mean_distance.csv"
+            assert [int(line.split(",")[0]) for line in curve.read_text().split()] == [1, 2]
+    # each ablation is the full preset with its one technique removed
+    full = configs["infogail"].trainer
+    assert (full.critic_loss, full.lambda_env, full.replay_buffer) == ("wgan", 1.0, True)
+    assert configs["no_wgan"].trainer.critic_loss == "gan"
+    assert configs["no_ra"].trainer.lambda_env == 0.0
+    assert configs["no_rb"].trainer.replay_buffer is False
+    gail = configs["gail"].trainer
+    assert (gail.critic_loss, gail.lambda_env, gail.replay_buffer) == ("gan", 0.0, False)
+    for row, cfg in configs.items():
+        assert cfg.latent.dim == 1 and cfg.trainer.lambda_info == 0.0, row
+        assert cfg.env.horizon == 20 and cfg.trainer.posterior_steps == 0, row  # quick_traffic
+
+
+def test_traffic_results_hold_table2_the_expert_targets_and_curves(reproduced_traffic):
+    out, _, _ = reproduced_traffic
+    text = _results(out)
+    assert "## traffic: Table 2" in text and "`infogail-reproduce --profile quick" in text
+    paper = {"Behavior Cloning": "701.83", "GAIL": "914.45", "InfoGAIL \\ RB": "1031.13"}
+    paper.update({"InfoGAIL \\ RA": "1123.89", "InfoGAIL \\ WGAN": "1177.72"})
+    paper.update(
+        {"InfoGAIL (all techniques)": "1226.68", "Expert (scripted; paper: human)": "1203.51"}
+    )
+    for label, number in paper.items():
+        row = re.search(rf"\| {re.escape(label)} \| ([0-9.]+)[^|]*\|.*\| {number} \|", text)
+        assert row and float(row.group(1)) > 10, label  # 20 steps at ~25 m/s: ~50 m
+    # the expert drove the same held-out scenarios (cached), and never crashed there
+    expert = json.loads((out / "table2" / "expert_seed0.json").read_text())
+    assert expert["key"]["env_seeds"] == [1_000_000, 1_000_001]
+    assert expert["metrics"]["crash_rate"] == 0.0 and len(expert["metrics"]["distances"]) == 2
+    targets = text.split("### Targets (issue 10", 1)[1].split("###", 1)[0]
+    for target in ("GAIL beyond BC", "every InfoGAIL variant beyond GAIL", "within 10 %"):
+        assert target in targets
+    assert re.search(
+        r"\| InfoGAIL at least as far as InfoGAIL \\ RB \| [0-9.]+ vs [0-9.]+ \|", text
+    )
+    assert (out / "figures" / "traffic" / "learning_curves.png").stat().st_size > 5000
+    assert "![traffic learning curves](figures/traffic/learning_curves.png)" in text
+
+
+def test_traffic_rows_are_validated_and_resume_trains_nothing(reproduced_traffic, monkeypatch):
+    out, _, argv = reproduced_traffic
+    cache = out / "table2" / "expert_seed0.json"
+    before = cache.stat().st_mtime_ns
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("infogail-reproduce retrained a complete run")
+
+    monkeypatch.setattr(reproduce, "run_training", no_training)
+    assert reproduce.main(argv) == 0
+    assert cache.stat().st_mtime_ns == before  # the expert row came from its cache
+    assert reproduce.experiment_name("traffic", "no_rb") == "traffic_no_rb"
+    with pytest.raises(ValueError, match="pass has no row 'no_rb'"):
+        reproduce.experiment_name("pass", "no_rb")
+    # a subset of Table 2's rows needs --train-only, naming the rows left out
+    with pytest.raises(ValueError, match=r"traffic: \['no_wgan', 'no_ra', 'no_rb', 'gail', 'bc'\]"):
+        reproduce.reproduce(profile="quick", tasks=["traffic"], out=out, algos=["infogail"])
+
+
+def test_a_copy_without_checkpoints_reuses_table1_from_its_cache(reproduced, tmp_path, monkeypatch):
+    """A fresh checkout: the run folders' small files and Table 1's cache are committed, the
+    checkpoints are not, and every path and modification time differs."""
+    import shutil
+
+    import infogail_trl.evaluation as evaluation
+
+    out, data, _ = reproduced
+    copy, demos = tmp_path / "checkout", tmp_path / "data"
+    shutil.copytree(out, copy)
+    shutil.copytree(data, demos)  # the same demos, re-recorded elsewhere: same content
+    for pt in copy.glob("runs/**/*.pt"):  # .gitignore: no .pt file of a run folder is committed
+        pt.unlink()
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("Table 1 was refitted although its cache matches")
+
+    monkeypatch.setattr(evaluation, "mode_classifier_table", no_fit)
+    monkeypatch.setattr(reproduce, "run_training", no_fit)
+    argv = ["--profile", "quick", "--tasks", "pass", "--seeds", "0", "--out", str(copy)]
+    assert reproduce.main([*argv, "--data-root", str(demos), "--results-only"]) == 0
+
+    def table1_rows(path):
+        section = path.read_text().split("### Table 1", 1)[1].split("###", 1)[0]
+        return [line for line in section.splitlines() if line.startswith("|")]
+
+    # the same Table 1, Q row included
+    assert table1_rows(copy / "results.md") == table1_rows(out / "results.md")
+    assert any(row.startswith("| InfoGAIL (Q) |") for row in table1_rows(copy / "results.md"))
+    # a cache that does not match (other demos) cannot stand in for a missing checkpoint
+    cache = copy / "table1" / "pass_seed0.json"
+    stale = json.loads(cache.read_text())
+    stale["infogail"]["key"]["seed"] = 5
+    cache.write_text(json.dumps(stale))
+    with pytest.raises(reproduce.ReproduceError, match="checkpoint.pt is absent"):
+        reproduce.reproduce(
+            profile="quick",
+            tasks=["pass"],
+            seeds=[0],
+            out=copy,
+            data_root=demos,
+            results_only=True,
+        )

@@ -25,8 +25,8 @@ trainer:
   posterior_steps: 50
   posterior_batch_size: 512
   # reward = scale * r(D) + offset + lambda_info * log Q + lambda_env * env_reward
+  # (lambda_env: the reward_augmentation group)
   lambda_info: 0.3
-  lambda_env: 0.0
   # gan_logit = log(1-D) - log D: does not saturate where D is sure (measured: 3/3 modes on
   # seeds where -log D collapsed two codes onto one mode)
   critic_reward: gan_logit   # auto | wgan (-D) | gan (-log D) | gan_logit

@@ -14,6 +14,15 @@ frame:
   width: 200
   height: 110
 small_size: 50
+# the policy's and V's input: a frozen ResNet trunk's `features` of `pixels` (null: raw pixels);
+# the same CPU trunk as pass and turn (see configs/env/pass.yaml)
+features:
+  arch: resnet18
+  layer: layer2
+  weights: null
+  seed: 0
+  resize: [55, 100]
+  batch_size: 256
 # highway-env config overrides (see infogail_trl/envs/driving.py for the defaults)
 scenario: {}
 # the scripted expert's per-demonstration parameter ranges, {name: [low, high]}

@@ -1,4 +1,4 @@
-"""``infogail-reproduce``: the visual results (pass, turn) regenerated from scratch by one command.
+"""``infogail-reproduce``: the visual results (pass, turn, traffic) made by one command.
 
     infogail-reproduce --profile cpu                    # docs/results/cpu/results.md
     infogail-reproduce --profile quick --tasks pass --seeds 0 --out /tmp/quick
@@ -24,12 +24,20 @@ paper's Figures 3-4) and table. Then ``OUT/results.md`` holds, per task, Table 1
 baselines are cached in ``OUT/table1/``), the behaviour of the codes (InfoGAIL vs GAIL vs BC,
 mean ± sd over seeds), the per-run metrics, the targets of issue 9, the figures (copied under
 ``OUT/figures/``) and the wall times, each with the command that made it.
+
+Traffic is the paper's Table 2 instead (:data:`TABLE2_ROWS`: InfoGAIL with every technique,
+its three ablations, GAIL, BC; no latent code): one run per row and seed, each evaluated at its
+end on held-out scenarios (``eval.seed_offset``), the distance driven before a crash per row
+(mean ± sd over seeds, pooled median and std), the scripted expert on the same scenarios
+(cached in ``OUT/table2/``), the paper's ordering checked, and the distance per iteration of
+every row (the training batches' ``rollout/mean_distance``) in one figure.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import json
 import os
 import platform
@@ -54,7 +62,10 @@ __all__ = [
     "BEHAVIOUR_COLUMNS",
     "PROFILES",
     "TABLE1_OPTIONS",
+    "TABLE2_ROWS",
     "TASKS",
+    "TASK_PLANS",
+    "TaskPlan",
     "PlannedRun",
     "ReproduceError",
     "behaviour_markdown",
@@ -69,9 +80,34 @@ __all__ = [
     "table1",
 ]
 
-TASKS = ("pass", "turn")
-#: In the order of every table: the method, then its two baselines.
+#: In the order of every table: the method, then its two baselines (pass, turn).
 ALGOS = ("infogail", "gail", "bc")
+#: Table 2's trained rows (traffic): experiment ``traffic[_<row>]``; the expert row is measured.
+TABLE2_ROWS = ("infogail", "no_wgan", "no_ra", "no_rb", "gail", "bc")
+
+
+@dataclass(frozen=True)
+class TaskPlan:
+    """What the reproduction trains and writes for one task.
+
+    ``rows``: the runs per seed, experiment ``<task>`` (``infogail``) or ``<task>_<row>``;
+    ``staged``: rows evaluated in stages (the training-progress figure); ``table``: its
+    section of results.md, ``"table1"`` (modes, Table 1) or ``"table2"`` (distance, Table 2).
+    """
+
+    rows: tuple[str, ...]
+    staged: tuple[str, ...] = ()
+    table: str = "table1"
+
+
+TASK_PLANS: dict[str, TaskPlan] = {
+    "pass": TaskPlan(ALGOS, staged=("infogail",)),
+    "turn": TaskPlan(ALGOS, staged=("infogail",)),
+    "traffic": TaskPlan(TABLE2_ROWS, table="table2"),
+}
+TASKS = tuple(TASK_PLANS)
+#: Every row of any task (``--algos``).
+ROWS = tuple(dict.fromkeys(r for plan in TASK_PLANS.values() for r in plan.rows))
 PROFILES = ("quick", "cpu", "faithful")
 #: Keywords of Table 1's fits per profile (``mode_classifier_table``'s ``options``): the quick
 #: profile's (tests, a few hundred pairs) fit smaller versions of every method; the others use
@@ -85,7 +121,14 @@ TABLE1_OPTIONS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 _TABLE1_ORDER = ("chance", "kmeans", "pca", "infogail", "svm", "cnn")
-_LABELS = {"infogail": "InfoGAIL", "gail": "GAIL", "bc": "BC"}
+_LABELS = {
+    "infogail": "InfoGAIL",
+    "gail": "GAIL",
+    "bc": "BC",
+    "no_wgan": "InfoGAIL\\WGAN",
+    "no_ra": "InfoGAIL\\RA",
+    "no_rb": "InfoGAIL\\RB",
+}
 _MANIFEST = "reproduce.json"
 
 
@@ -106,11 +149,14 @@ def experiment_name(task: str, algo: str) -> str:
     """The hydra experiment preset of ``task`` and ``algo`` (``configs/experiment/``).
 
     Example:
-        >>> experiment_name("pass", "infogail"), experiment_name("turn", "bc")
-        ('pass', 'turn_bc')
+        >>> experiment_name("pass", "infogail"), experiment_name("traffic", "no_ra")
+        ('pass', 'traffic_no_ra')
     """
-    if algo not in ALGOS:
-        raise ValueError(f"experiment_name: unknown algo {algo!r}; known: {ALGOS}")
+    if task not in TASK_PLANS:
+        raise ValueError(f"experiment_name: unknown task {task!r}; known: {TASKS}")
+    rows = TASK_PLANS[task].rows
+    if algo not in rows:
+        raise ValueError(f"experiment_name: {task} has no row {algo!r}; known: {rows}")
     return task if algo == "infogail" else f"{task}_{algo}"
 
 
@@ -268,10 +314,10 @@ def plan_runs(
     data_root: str | os.PathLike,
     overrides: Sequence[str] = (),
     points: int = 4,
-    algos: Sequence[str] = ALGOS,
+    algos: Sequence[str] | None = None,
 ) -> list[PlannedRun]:
-    """Every run of the reproduction, task by task, seed by seed, ``algos`` (by default
-    :data:`ALGOS`) in that order.
+    """Every run of the reproduction, task by task, seed by seed, row by row of its
+    :data:`TASK_PLANS` entry (only those among ``algos``, if given).
 
     Example:
         >>> runs = plan_runs(profile="quick", tasks=["pass"], seeds=[0], out="out", data_root=".")
@@ -281,7 +327,8 @@ def plan_runs(
     runs = []
     for task in tasks:
         for seed in seeds:
-            for algo in (a for a in ALGOS if a in algos):
+            plan = TASK_PLANS[task]
+            for algo in (a for a in plan.rows if algos is None or a in algos):
                 extra = _overrides(task, algo, profile=profile, seed=seed, data_root=data_root)
                 cfg = compose_run_config(
                     task, algo, profile=profile, seed=seed, data_root=data_root, overrides=overrides
@@ -297,7 +344,7 @@ def plan_runs(
                 iterations = run.iterations
                 run.stages = (
                     progress_points(iterations, points=points)
-                    if algo == "infogail"
+                    if algo in plan.staged
                     else [iterations]
                 )
                 runs.append(run)
@@ -402,9 +449,13 @@ def mean_sd(values: Sequence[float | None], *, digits: int = 3) -> str:
 
 
 def _file_key(path: Path) -> dict[str, Any]:
-    """What identifies a file's version here: its path, size and modification time."""
-    stat = path.stat()
-    return {"path": str(path), "bytes": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+    """What identifies a file's version: its name, size and SHA-256 (not its path or
+    modification time, so a fresh checkout or a copy of the output folder keeps its caches)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            digest.update(chunk)
+    return {"name": path.name, "bytes": path.stat().st_size, "sha256": digest.hexdigest()}
 
 
 def table1(
@@ -420,8 +471,10 @@ def table1(
     All columns use the task's held-out split of the training (``env.demos.heldout_share``,
     ``split_seed``: the same for every run seed); the baselines (K-means, PCA, SVM, CNN) are
     fitted on its train split with the run's seed, the InfoGAIL row is the run's posterior Q.
-    Both are cached in ``cache_dir/<task>_seed<s>.json``, reused while the demonstration file,
-    split, seed and ``options`` (and, for Q, the checkpoint) are the same, unless ``force``.
+    Both are cached in ``cache_dir/<task>_seed<s>.json``, reused while the demonstration file
+    (by content), split, seed and ``options`` (and, for Q, the checkpoint) are the same, unless
+    ``force``. A run folder without its ``checkpoint.pt`` (a checkout: checkpoints are not
+    committed) reuses its cached Q row if the rest of the key matches.
     """
     from infogail_trl.evaluation import METHODS, mode_classifier_table
     from infogail_trl.experiment import build_task, load_expert_demos, load_run
@@ -449,7 +502,7 @@ def table1(
             "options": json.loads(json.dumps(dict(options or {}))),
             "seed": run.seed,
         }
-        q_key = {**key, "checkpoint": _file_key(run.run_dir / "checkpoint.pt")}
+        checkpoint = run.run_dir / "checkpoint.pt"
         path = cache_dir / f"{run.task}_seed{run.seed}.json"
         cached = {} if force else (_read_json(path) or {})
         changed = False
@@ -463,7 +516,18 @@ def table1(
                     train, heldout=heldout, methods=METHODS, seed=run.seed, options=options
                 ),
             }
-        if (cached.get("infogail") or {}).get("key") != q_key:
+        q_cached = cached.get("infogail") or {}
+        if not checkpoint.is_file():
+            same = {k: v for k, v in q_cached.get("key", {}).items() if k != "checkpoint"} == key
+            if not same:
+                raise ReproduceError(
+                    f"{checkpoint} is absent and {path} holds no InfoGAIL Q row for this run "
+                    "(demos, split, seed, options): Table 1's Q row needs the checkpoint; "
+                    "retrain the run (--force)"
+                )
+            _log(f"{run.task} seed {run.seed}: no checkpoint.pt, the Q row of Table 1 is cached")
+        q_key = {**key, "checkpoint": _file_key(checkpoint)} if checkpoint.is_file() else None
+        if q_key is not None and q_cached.get("key") != q_key:
             changed = True
             train, heldout = demos()
             q = mode_classifier_table(
@@ -574,6 +638,8 @@ def _interpolated_figure(run: PlannedRun, out: Path, *, force: bool) -> Path | N
         return None
     codes = torch.cat([torch.eye(dim), (torch.eye(dim)[:1] + torch.eye(dim)[1:2]) / 2])
     cache = run.run_dir / "interpolated_trajectories.pt"
+    if not (cache.is_file() or (run.run_dir / "checkpoint.pt").is_file()):
+        return out if out.is_file() else None  # a checkout: the committed figure, if any
     if not _stale(cache, [run.run_dir / "checkpoint.pt"], force=force):
         if not _stale(out, [cache]):
             return out
@@ -608,6 +674,8 @@ def _progress_figure(run: PlannedRun, out: Path, *, force: bool) -> Path | None:
     if len(run.stages) < 2:
         return None
     sources = [run.run_dir / "progress" / f"iter_{k}.pt" for k in run.stages]
+    if not all(source.is_file() for source in sources):
+        return out if out.is_file() else None  # a checkout: the committed figure, if any
     if not _stale(out, sources, force=force):
         return out
     stages = [
@@ -624,11 +692,12 @@ def _progress_figure(run: PlannedRun, out: Path, *, force: bool) -> Path | None:
 
 def _stale(target: Path, sources: Sequence[Path], *, force: bool = False) -> bool:
     """Whether ``target`` must be (re)drawn: absent, older than one of ``sources``, or
-    ``force``."""
+    ``force``. Absent sources do not count: a checkout has the committed figures but not the
+    ``.pt`` files they were drawn from."""
     if force or not target.is_file():
         return True
     made = target.stat().st_mtime_ns
-    return any(source.stat().st_mtime_ns > made for source in sources)
+    return any(source.is_file() and source.stat().st_mtime_ns > made for source in sources)
 
 
 def _link(path: Path, root: Path) -> str:
@@ -655,7 +724,8 @@ def _settings_markdown(cfg: DictConfig) -> str:
         ("demonstrations per mode", str(cfg.env.demos.episodes_per_mode)),
         (
             "held-out split",
-            f"heldout_share {cfg.env.demos.heldout_share}, split_seed {cfg.env.demos.split_seed}",
+            f"heldout_share {OmegaConf.select(cfg, 'env.demos.heldout_share', default=0.0)}, "
+            f"split_seed {OmegaConf.select(cfg, 'env.demos.split_seed', default=0)}",
         ),
         ("iterations (InfoGAIL, GAIL)", str(cfg.trainer.iterations)),
         ("envs per iteration", str(cfg.env.n_envs)),
@@ -728,7 +798,7 @@ def _task_section(
     figures = out / "figures" / task
     figures.mkdir(parents=True, exist_ok=True)
     seeds = sorted({r.seed for r in runs})
-    by_algo = {a: [r.metrics or {} for r in runs if r.algo == a] for a in ALGOS}
+    by_algo = {a: [r.metrics or {} for r in runs if r.algo == a] for a in TASK_PLANS[task].rows}
     tables = table1(runs, cache_dir=out / "table1", options=options, force=force)
     _log(f"{task}: Table 1 done; figures")
     first = runs[0].config
@@ -828,7 +898,10 @@ def _figure_lines(
             continue  # a seed whose three runs are not all complete: no comparison yet
         path = figures / f"compare_seed{seed}.png"
         dirs = [trio[a].run_dir for a in ("bc", "gail", "infogail")]
-        if _stale(path, [d / "eval_trajectories.pt" for d in dirs], force=force):
+        sources = [d / "eval_trajectories.pt" for d in dirs]
+        if not all(source.is_file() for source in sources) and not path.is_file():
+            continue  # a checkout without the rollouts, and no committed figure
+        if _stale(path, sources, force=force):
             compare_runs(dirs, path)
         compare = "infogail-eval --compare " + " ".join(
             _link(trio[a].run_dir, out) for a in ("bc", "gail", "infogail")
@@ -906,6 +979,176 @@ def _figure_lines(
     return lines
 
 
+# ------------------------------------------------------------------------------ Table 2
+def expert_row(
+    runs: Sequence[PlannedRun], *, cache_dir: Path, force: bool = False
+) -> list[dict[str, Any]]:
+    """Table 2's expert row: per seed of ``runs``, the scripted expert
+    (:func:`~infogail_trl.experts.driving.expert_rollouts`) on the held-out scenarios the runs
+    of that seed are evaluated on (``eval.episodes_per_code`` envs seeded from ``seed +
+    eval.seed_offset``), as metrics like a run's (``distances``, ``mean_distance``, ...).
+    Cached in ``cache_dir/expert_seed<s>.json`` while the scenario, expert and seeds are the
+    same, unless ``force``. The frames are not needed: they are rendered at 16x16.
+    """
+    from infogail_trl.evaluation import distance_metrics
+    from infogail_trl.experiment import build_task
+    from infogail_trl.experts.driving import expert_rollouts
+
+    rows = []
+    for seed in sorted({r.seed for r in runs}):
+        cfg = next(r.config for r in runs if r.seed == seed)
+        task = build_task(cfg)
+        first = int(cfg.seed) + int(OmegaConf.select(cfg, "eval.seed_offset", default=0))
+        env_seeds = [first + i for i in range(int(cfg.eval.episodes_per_code))]
+        gym_config = {**task.gym_config(), "observation": {"width": 16, "height": 16}}
+        section = OmegaConf.select(cfg, "env.expert", default=None)
+        params = {} if section is None else OmegaConf.to_container(section, resolve=True)
+        key = {
+            "scenario": task.scenario,
+            "gym_config": json.loads(json.dumps(gym_config)),
+            "expert": params,
+            "env_seeds": env_seeds,
+            "seed": seed,
+        }
+        path = cache_dir / f"expert_seed{seed}.json"
+        cached = None if force else _read_json(path)
+        if cached is None or cached.get("key") != key:
+            _log(f"{task.scenario}: the expert on {len(env_seeds)} held-out scenarios, seed {seed}")
+            episodes = expert_rollouts(
+                task.scenario, env_seeds=env_seeds, seed=seed, env_config=gym_config, params=params
+            )
+            distances = [round(e.distance, 2) for e in episodes]
+            crashed = [e.crashed or e.offroad for e in episodes]
+            cached = {
+                "key": key,
+                "metrics": {
+                    **distance_metrics(distances, crashed),
+                    "distances": distances,
+                    "steps": [e.steps for e in episodes],
+                },
+            }
+            _write_json(path, cached)
+        rows.append(cached["metrics"])
+    return rows
+
+
+def _table2_settings(cfg: DictConfig) -> str:
+    t = cfg.trainer
+    rows = [
+        ("envs (trajectories) per iteration", str(cfg.env.n_envs)),
+        ("iterations (adversarial rows)", str(t.iterations)),
+        ("episode horizon (steps at 10 Hz)", str(cfg.env.horizon)),
+        ("demonstrations", f"{cfg.env.demos.episodes_per_mode} x {cfg.env.horizon} steps"),
+        (
+            "reward (adversarial rows)",
+            f"{t.critic_reward_offset} per step alive + {t.critic_reward_scale} x r(D) "
+            f"+ lambda0 x speed along the lane / 30 m/s (lambda0 = {t.lambda_env}; \\RA, GAIL: 0)",
+        ),
+        ("critic (\\WGAN, GAIL: the GAN objective)", f"{t.critic_loss}, lr {t.critic_lr}"),
+        ("replay buffer (\\RB, GAIL: none)", f"{t.replay_buffer_size} frames"),
+        ("critic steps per iteration", f"{t.critic_steps} (+{t.critic_warmup_steps} early)"),
+        ("BC epochs (every row's initialisation)", str(t.bc_epochs)),
+        (
+            "evaluation",
+            f"{cfg.eval.episodes_per_code} episodes per run, env seeds seed + "
+            f"{OmegaConf.select(cfg, 'eval.seed_offset', default=0)} + i (held out)",
+        ),
+        ("trunk (env.features)", _trunk_text(cfg)),
+    ]
+    return "\n".join(["| setting | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in rows]])
+
+
+def _table2_section(
+    task: str,
+    runs: Sequence[PlannedRun],
+    *,
+    out: Path,
+    command: str,
+    options: Mapping[str, Any],
+    force: bool,
+) -> list[str]:
+    """Table 2 of ``task`` (traffic): distances per row, the expert, targets, curves."""
+    from infogail_trl.evaluation import (
+        learning_curves_figure,
+        read_scalar_curve,
+        table2_markdown,
+        table2_rows,
+        table2_targets,
+    )
+
+    plan = TASK_PLANS[task]
+    by_row = {row: [r.metrics or {} for r in runs if r.algo == row] for row in plan.rows}
+    expert = expert_row(runs, cache_dir=out / "table2", force=force)
+    rows = table2_rows({**by_row, "expert": expert})
+    first = runs[0].config
+    lines = [f"## {task}: Table 2, distance driven before a crash (no latent code)", ""]
+    lines += [f"`{command}`", "", table2_markdown(rows), ""]
+    lines += [
+        f"Distance: x travelled [m] in the first episode of each evaluation rollout, until a "
+        f"crash or leaving the road, within {first.env.horizon} steps at 10 Hz; actions sampled; "
+        "held-out scenarios (env seeds never used by training). Mean ± sample sd over seeds "
+        "of each run's mean; median and std over every episode of the row. The expert: the "
+        "scripted driver that recorded the demonstrations, on the same scenarios "
+        "(`expert_rollouts`, cached in table2/). The paper's numbers are TORCS rollouts in "
+        "its own (unstated) units: compare orderings, not values.",
+        "",
+        "Settings (each row is `configs/experiment/traffic[_<row>].yaml`, one change each from "
+        "`traffic`):",
+        "",
+        _table2_settings(first),
+        "",
+    ]
+    lines += ["### Targets (issue 10: the paper's ordering)", ""]
+    lines += ["| target | measured | met |", "|---|---|---|"]
+    lines += [f"| {t} | {m} | {'yes' if ok else 'no'} |" for t, m, ok in table2_targets(rows)]
+    lines += ["", "### Per run", ""]
+    lines += [
+        "| row | seed | mean distance | median | std | crash rate | train wall time [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        m = run.metrics or {}
+        lines.append(
+            f"| {_LABELS[run.algo]} | {run.seed} | {m.get('mean_distance', 0.0):.1f} | "
+            f"{m.get('median_distance', 0.0):.1f} | {m.get('std_distance', 0.0):.1f} | "
+            f"{m.get('crash_rate', 0.0):.2f} | {m.get('train_wall_time_s', 0.0):.0f} |"
+        )
+    curves = {}
+    for row in plan.rows:
+        seeds = [r for r in runs if r.algo == row and r.adversarial]
+        found = [
+            read_scalar_curve(r.run_dir)
+            for r in seeds
+            if (r.run_dir / "logs" / "scalars" / "rollout" / "mean_distance.csv").is_file()
+        ]
+        if found:
+            curves[row] = found
+    levels = {k: rows[k]["mean"] for k in ("bc", "expert") if k in rows}
+    lines += [""]
+    if curves:
+        figure = learning_curves_figure(
+            curves,
+            levels=levels,
+            out=out / "figures" / task / "learning_curves.png",
+            title=f"{task}: distance per iteration (training batches, mean over seeds)",
+        )
+        lines += [
+            "### Learning curves",
+            "",
+            "Distance per iteration: the first episode of each env of the iteration's training "
+            "batch (`rollout/mean_distance` in the run's logs; training scenarios, sampled "
+            "actions), mean over seeds, the seeds' range shaded; BC and the expert (evaluation "
+            "means) as lines.",
+            "",
+            f"![{task} learning curves]({_link(figure, out)})",
+            "",
+        ]
+    return lines
+
+
+_SECTIONS = {"table1": _task_section, "table2": _table2_section}
+
+
 def _wall_markdown(runs: Sequence[PlannedRun], trained: set[str]) -> str:
     lines = [
         "| run | train wall time [s] (metrics.json) | training + evaluations [s] | this call |",
@@ -945,7 +1188,7 @@ def reproduce(
     dry_run: bool = False,
     overrides: Sequence[str] = (),
     points: int = 4,
-    algos: Sequence[str] = ALGOS,
+    algos: Sequence[str] | None = None,
     train_only: bool = False,
     results_only: bool = False,
 ) -> Path | None:
@@ -972,15 +1215,18 @@ def reproduce(
             f"infogail-reproduce: tasks must be among {TASKS} and seeds given, got tasks "
             f"{list(tasks)}, seeds {list(seeds)}"
         )
-    if not algos or any(a not in ALGOS for a in algos):
-        raise ValueError(f"infogail-reproduce: algos must be among {ALGOS}, got {list(algos)}")
+    if algos is not None and (not algos or any(a not in ROWS for a in algos)):
+        raise ValueError(f"infogail-reproduce: algos must be among {ROWS}, got {list(algos)}")
     if train_only and results_only:
         raise ValueError("infogail-reproduce: train_only and results_only exclude each other")
-    if set(algos) != set(ALGOS) and not train_only:
-        raise ValueError(
-            f"infogail-reproduce: algos {list(algos)} needs train_only (--train-only): the "
-            f"results compare every algorithm {ALGOS}"
-        )
+    if algos is not None and not train_only:
+        left_out = {t: [r for r in TASK_PLANS[t].rows if r not in algos] for t in tasks}
+        if any(left_out.values()):
+            raise ValueError(
+                f"infogail-reproduce: algos {list(algos)} needs train_only (--train-only): the "
+                "results compare every row of a task, and these are left out: "
+                + "; ".join(f"{t}: {rows}" for t, rows in left_out.items() if rows)
+            )
     runs = plan_runs(
         profile=profile,
         tasks=tasks,
@@ -1039,7 +1285,7 @@ def reproduce(
         f"{os.cpu_count()} CPUs, torch {torch.__version__}, "
         f"{'CUDA ' + torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'no GPU'}.",
         "",
-        "Each run is `infogail-train experiment=<task>[_gail|_bc] "
+        "Each run is `infogail-train experiment=<task>[_<row>] "
         f"profile={profile} seed=<s>` (listed in the wall-time table); InfoGAIL's is trained in "
         "stages, each resuming the previous stage's checkpoint after its evaluation, for the "
         "training-progress figure. The checkpoint does not hold the highway-env envs' random "
@@ -1047,8 +1293,9 @@ def reproduce(
         "uninterrupted `infogail-train` run: same config and algorithm, not the same numbers "
         "(with `--progress-points 2`, BC init and end, its one resume precedes any iteration).",
         "",
-        f"Settings of profile `{profile}` (configs/profile/{profile}.yaml after the task's "
-        "experiment preset):",
+        f"Settings of profile `{profile}` for {runs[0].task} (configs/profile/{profile}.yaml "
+        "after the task's experiment preset; a task's own cuts, if any, in "
+        f"configs/budget/{profile}_<task>.yaml):",
         "",
         _settings_markdown(cfg),
         "",
@@ -1061,8 +1308,9 @@ def reproduce(
             "",
         ]
     for task in (t for t in tasks if any(r.task == t for r in runs)):
+        section = _SECTIONS[TASK_PLANS[task].table]
         with torch_threads(int(cfg.get("threads", 1))):
-            lines += _task_section(
+            lines += section(
                 task,
                 [r for r in runs if r.task == task],
                 out=out,
@@ -1113,9 +1361,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--algos",
         nargs="+",
-        default=list(ALGOS),
-        choices=ALGOS,
-        help="train only these algorithms' runs (with --train-only)",
+        default=None,
+        choices=ROWS,
+        help="train only these rows' runs (with --train-only; pass, turn: infogail gail bc; "
+        "traffic: " + " ".join(TABLE2_ROWS) + ")",
     )
     parser.add_argument(
         "--train-only",

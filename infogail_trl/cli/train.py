@@ -169,7 +169,7 @@ def _truncate_csv_logs(run_dir: Path, iteration: int) -> None:
 
     torchrl's ``CSVLogger`` appends to existing files, so the resumed run's rows follow.
     """
-    for path in (run_dir / "logs" / "scalars").glob("*.csv"):
+    for path in (run_dir / "logs" / "scalars").rglob("*.csv"):
         lines = path.read_text().splitlines(keepends=True)
         kept = [ln for ln in lines if ln.strip() and int(float(ln.split(",", 1)[0])) <= iteration]
         if len(kept) != len(lines):
@@ -232,6 +232,7 @@ def _run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         return_trajectories=True,
         task=task,
     )
+    metrics["eval_seed"] = metrics.pop("seed")
     metrics.update(
         {
             "name": str(cfg.name),

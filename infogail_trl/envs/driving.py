@@ -403,12 +403,21 @@ class TurnEnv(_DrivingMixin, RacetrackEnv):
 class TrafficEnv(_DrivingMixin, HighwayEnv):
     """Long-horizon driving (Table 2): 4 lanes, ``vehicles_count`` IDM/MOBIL cars, 50 s.
 
+    Its reward (the paper's reward augmentation "drive faster", section 4.5) is the ego's speed
+    *along its lane*, ``speed * cos(heading - lane heading) / lane_speed_scale``: negative when
+    driving backwards and not paid for speed across the road (a reward on ``|v|`` teaches
+    spinning). Paid for every step, the last one included; the episode ends on a crash or off
+    the road, so it also pays for staying alive.
+
     Example:
         >>> env = TrafficEnv(config={"observation": {"width": 64, "height": 32},
         ...                          "vehicles_count": 5, "duration": 1.0})
         >>> obs, _ = env.reset(seed=0)
         >>> obs["aux"].shape, env.unwrapped.max_steps
         ((6,), 10)
+        >>> _, reward, *_ = env.step([0.0, 0.0])
+        >>> round(reward, 2) == round(env.unwrapped.vehicle.speed / 30.0, 2)  # straight ahead
+        True
     """
 
     @classmethod
@@ -423,9 +432,23 @@ class TrafficEnv(_DrivingMixin, HighwayEnv):
                 "vehicles_density": 1.0,
                 "duration": 50.0,
                 "scaling": 4.0,
+                "lane_speed_scale": 30.0,
             }
         )
         return config
+
+    def lane_speed(self) -> float:
+        """The ego's speed along the lane it is in [m/s] (backwards: negative)."""
+        vehicle = self.vehicle
+        lane = self.road.network.get_lane(vehicle.lane_index)
+        s, _ = lane.local_coordinates(vehicle.position)
+        return float(vehicle.speed * np.cos(vehicle.heading - lane.heading_at(s)))
+
+    def _rewards(self, action: Any) -> dict[str, float]:
+        return {"lane_speed": self.lane_speed() / float(self.config["lane_speed_scale"])}
+
+    def _reward(self, action: Any) -> float:
+        return self._rewards(action)["lane_speed"]
 
 
 def register_driving_envs() -> None:

@@ -18,6 +18,9 @@ matching, as the paper's Table 1 does. One job per module:
 - :mod:`~infogail_trl.evaluation.driving`: the driving figures (the paper's Figures 3-4):
   :func:`driving_trajectory_figure`, :func:`training_progress_figure`,
   :func:`interpolated_code_figure`, :func:`driving_compare_figure`, :func:`frame_strip_figure`.
+- :mod:`~infogail_trl.evaluation.ablation`: the paper's Table 2 (rollout distance per ablation
+  row, :func:`table2_rows`, :func:`table2_markdown`, :func:`table2_targets`) and its learning
+  curves (:func:`read_scalar_curve`, :func:`learning_curves_figure`).
 - :mod:`~infogail_trl.evaluation.report`: :func:`write_report` (``report.md``,
   ``metrics.json``).
 - :mod:`~infogail_trl.evaluation.circles`: the circles task's metrics (:func:`fit_circle`,
@@ -25,6 +28,17 @@ matching, as the paper's Table 1 does. One job per module:
   :class:`~infogail_trl.tasks.circles.CirclesTask`.
 """
 
+from infogail_trl.evaluation.ablation import (
+    PAPER_TABLE2,
+    TABLE2_LABELS,
+    TABLE2_ORDER,
+    distance_metrics,
+    learning_curves_figure,
+    read_scalar_curve,
+    table2_markdown,
+    table2_rows,
+    table2_targets,
+)
 from infogail_trl.evaluation.circles import (
     DEGENERATE_RADIUS,
     circle_mode_metrics,
@@ -123,4 +137,14 @@ __all__ = [
     "straight_road_lines",
     "strip_frames",
     "training_progress_figure",
+    # Table 2 (ablation)
+    "PAPER_TABLE2",
+    "TABLE2_LABELS",
+    "TABLE2_ORDER",
+    "distance_metrics",
+    "learning_curves_figure",
+    "read_scalar_curve",
+    "table2_markdown",
+    "table2_rows",
+    "table2_targets",
 ]

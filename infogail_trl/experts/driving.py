@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -40,6 +40,7 @@ __all__ = [
     "PassExpert",
     "TrafficExpert",
     "TurnExpert",
+    "expert_rollouts",
     "make_driving_expert",
     "measure_expert_success",
     "pass_side",
@@ -114,6 +115,8 @@ class EpisodeResult:
     mode_followed: int
     success: bool
     params: dict[str, float] = field(default_factory=dict)
+    #: x travelled [m] until the episode ended (the paper's rollout distance)
+    distance: float = 0.0
 
 
 class DrivingExpert:
@@ -430,15 +433,16 @@ def make_driving_expert(scenario: str, *, mode: int, seed: int | None = None, **
 
 
 def run_expert_episode(
-    env: Any, expert: DrivingExpert, *, seed: int, on_step: Any = None
+    env: Any, expert: DrivingExpert, *, seed: int | None, on_step: Any = None
 ) -> EpisodeResult:
-    """Run one episode of ``expert`` in the gymnasium ``env`` from ``env.reset(seed=seed)``.
+    """Run one episode of ``expert`` in the gymnasium ``env`` from ``env.reset(seed=seed)``
+    (``None``: the env's next scenario; the result's ``seed`` is then -1).
 
     ``on_step(obs, action)``, if given, is called before each step with the observation the
     action was chosen from. Success: no crash, on the road for the whole horizon, and the
     episode followed the expert's mode.
     """
-    obs, _ = env.reset(seed=int(seed))
+    obs, _ = env.reset(seed=None if seed is None else int(seed))
     params = expert.reset(env)
     egos, steps, terminated, truncated = [obs["ego"]], 0, False, False
     while not (terminated or truncated):
@@ -453,14 +457,55 @@ def run_expert_episode(
     followed = expert.mode_followed(np.stack(egos), env)
     return EpisodeResult(
         mode=expert.mode,
-        seed=int(seed),
+        seed=-1 if seed is None else int(seed),
         steps=steps,
         crashed=crashed,
         offroad=offroad,
         mode_followed=followed,
         success=bool(truncated and not terminated and followed == expert.mode),
         params=params,
+        distance=float(egos[-1][_X] - egos[0][_X]),
     )
+
+
+def expert_rollouts(
+    scenario: str,
+    *,
+    env_seeds: Sequence[int],
+    mode: int = 0,
+    seed: int = 0,
+    env_config: Mapping[str, Any] | None = None,
+    params: Mapping[str, Any] | None = None,
+) -> list[EpisodeResult]:
+    """One episode of the scripted expert of ``mode`` per seed ``s`` of ``env_seeds``, on the
+    scenario a policy's evaluation drives there (the expert's own draws from ``seed``): the
+    expert's row of Table 2. A torchrl env batch seeded with ``s0`` (``set_seed``) resets its
+    env ``i`` with seed ``s0 + i``, and the rollout's own reset draws the next scenario; so here
+    ``env.reset(seed=s)``, then the episode from the next reset. Each episode's expert is
+    seeded from ``(seed, mode, s)``.
+
+    Example:
+        >>> rows = expert_rollouts("traffic", env_seeds=[7], env_config={
+        ...     "observation": {"width": 16, "height": 16}, "duration": 1.0})
+        >>> rows[0].steps, rows[0].distance > 15, rows[0].crashed
+        (10, True, False)
+    """
+    import gymnasium as gym
+
+    from infogail_trl.envs.driving import GYM_IDS
+
+    env = gym.make(GYM_IDS[scenario], config=dict(env_config or {})).unwrapped
+    try:
+        rows = []
+        for s in env_seeds:
+            # the expert of each episode is seeded from (seed, mode, s): episodes reproduce alone
+            expert_seed = episode_seeds(seed, mode, int(s))[1]
+            expert = make_driving_expert(scenario, mode=mode, seed=expert_seed, params=params)
+            env.reset(seed=int(s))
+            rows.append(replace(run_expert_episode(env, expert, seed=None), seed=int(s)))
+        return rows
+    finally:
+        env.close()
 
 
 def episode_seeds(seed: int, mode: int, attempt: int) -> tuple[int, int]:

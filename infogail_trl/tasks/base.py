@@ -283,6 +283,11 @@ class Task(abc.ABC):
         JSON-serialisable values only.
         """
 
+    def rollout_metrics(self, batch: TensorDictBase) -> dict[str, float]:
+        """Scores of a training batch ``[n_envs, T]`` (the policy's own rollouts, sampled
+        actions), logged every iteration as ``rollout/<name>``; none by default."""
+        return {}
+
     def trajectories(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
         """What the run folder keeps of the evaluation rollouts (``eval_trajectories.pt``)."""
         return {"code_index": rollout.get("code_index")[:, 0]}

@@ -49,6 +49,7 @@ from torchvision.transforms.v2.functional import resize_image
 from infogail_trl.data import DemoWriter, Recorder, RecorderOption, register_recorder
 from infogail_trl.data.feature_cache import cached_features
 from infogail_trl.envs.driving import AUX_DIM, EGO_FIELDS, GYM_IDS, register_driving_envs
+from infogail_trl.evaluation.ablation import distance_metrics
 from infogail_trl.evaluation.driving import (
     driving_compare_figure,
     driving_trajectory_figure,
@@ -360,21 +361,27 @@ class DrivingTask(Task):
     def mode_metrics(
         self, rollout: TensorDictBase, code_index: torch.Tensor, num_codes: int
     ) -> dict[str, Any]:
+        """Modes per code (:func:`code_mode_metrics`), ``crash_rate``, and the distance [m]
+        driven in each trajectory's first episode (x travelled until its crash or the horizon:
+        the paper's "average distance"): ``distances``, their ``mean_distance``,
+        ``median_distance`` and ``std_distance``."""
         ego, alive = _episode_egos(rollout)
-        modes, distances = [], []
-        for e, ok in zip(ego, alive, strict=True):
-            modes.append(self.trajectory_mode(e) if ok else -1)
-            distances.append(float(e[-1, EGO_FIELDS.index("x")] - e[0, EGO_FIELDS.index("x")]))
+        modes = [self.trajectory_mode(e) if ok else -1 for e, ok in zip(ego, alive, strict=True)]
         metrics = code_mode_metrics(
             torch.tensor(modes),
             code_index,
             num_codes=num_codes,
             num_modes=len(self.mode_names),
         )
-        metrics["crash_rate"] = float(1.0 - sum(alive) / max(len(alive), 1))
-        metrics["mean_distance"] = float(sum(distances) / max(len(distances), 1))
+        metrics.update(_distance_metrics(ego, alive))
+        metrics["distances"] = [round(d, 2) for d in _distances(ego)]
         metrics["mode_names"] = list(self.mode_names)
         return metrics
+
+    def rollout_metrics(self, batch: TensorDictBase) -> dict[str, float]:
+        """``mean_distance`` and ``crash_rate`` of the first episode of each env of a training
+        batch (the collector resets the envs at each batch): the learning curve of Table 2."""
+        return _distance_metrics(*_episode_egos(batch))
 
     def trajectories(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
         """Per rollout: ``ego`` ``[n, T + 1, 8]``, ``code_index``, ``length`` (rows of its first
@@ -461,6 +468,16 @@ def _episode_ends(rollout: TensorDictBase, rows: int) -> tuple[torch.Tensor, tor
     first = torch.where(done.any(1), done.long().argmax(1), steps - 1)
     crashed = (terminated & (torch.arange(steps, device=done.device) <= first[:, None])).any(1)
     return (first + 2).clamp(max=rows).cpu(), crashed.cpu()
+
+
+def _distances(ego: Sequence[torch.Tensor]) -> list[float]:
+    x = EGO_FIELDS.index("x")
+    return [float(e[-1, x] - e[0, x]) for e in ego]
+
+
+def _distance_metrics(ego: Sequence[torch.Tensor], alive: Sequence[bool]) -> dict[str, float]:
+    """:func:`~infogail_trl.evaluation.ablation.distance_metrics` of the episodes' egos."""
+    return distance_metrics(_distances(ego), [not ok for ok in alive])
 
 
 def _episode_egos(rollout: TensorDictBase) -> tuple[list[torch.Tensor], list[bool]]:

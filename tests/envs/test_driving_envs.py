@@ -210,3 +210,26 @@ def test_check_env_specs_parallel_env(pair):
         assert not torch.equal(td["ego"][0], td["ego"][1])
     finally:
         env.close()
+
+
+def test_traffic_reward_is_the_speed_along_the_lane():
+    """Reward augmentation "drive faster" (Table 2): paid for speed along the lane, not for
+    speed across it, and negative backwards."""
+    env = _make("traffic", vehicles_count=0)
+    env.reset(seed=0)
+    base = env.unwrapped
+    _, reward, *_ = env.step(np.zeros(2, np.float32))
+    assert reward == pytest.approx(base.vehicle.speed / 30.0, rel=1e-3) and reward > 0.5
+    # the same speed, heading 60 deg off the lane: half the reward
+    base.vehicle.heading = np.pi / 3
+    assert base._reward(None) == pytest.approx(0.5 * base.vehicle.speed / 30.0, rel=1e-6)
+    base.vehicle.heading = np.pi
+    assert base._reward(None) == pytest.approx(-base.vehicle.speed / 30.0, rel=1e-6)
+    # the scale is a config key, and the info carries the named term
+    env.close()
+    env = _make("traffic", vehicles_count=0, lane_speed_scale=10.0)
+    env.reset(seed=0)
+    _, reward, *_, info = env.step(np.zeros(2, np.float32))
+    assert reward == pytest.approx(env.unwrapped.vehicle.speed / 10.0, rel=1e-3)
+    assert info["rewards"] == {"lane_speed": pytest.approx(reward)}
+    env.close()

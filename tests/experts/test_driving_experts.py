@@ -13,6 +13,7 @@ from infogail_trl.experts.driving import (
     PassExpert,
     TrafficExpert,
     TurnExpert,
+    expert_rollouts,
     make_driving_expert,
     measure_expert_success,
     pass_side,
@@ -139,3 +140,29 @@ def test_measure_expert_success_resumes_from_its_file(tmp_path):
     assert len(rows2) == 4 and rows2[:2] == rows  # only the two new episodes ran
     assert second["modes"]["outer"]["episodes"] == 2
     assert second["modes"]["outer"]["success_rate"] == 1.0
+
+
+def test_expert_rollouts_drive_the_scenarios_a_policy_is_evaluated_on():
+    """Table 2's expert row: the scenario of env ``i`` of a torchrl batch seeded with s0."""
+    import torch
+
+    from infogail_trl.envs.driving import GYM_IDS
+    from infogail_trl.tasks.driving import _vector_env
+
+    config = {**SMALL, "duration": 3.0, "vehicles_count": 8}
+    batch = _vector_env(GYM_IDS["traffic"], config, 3, None)
+    batch.set_seed(1000)
+    first = batch.reset()["ego"]
+    batch.close()
+    env = TrafficEnv(config=config)
+    for i in range(3):
+        env.reset(seed=1000 + i)
+        obs, _ = env.reset()
+        torch.testing.assert_close(torch.as_tensor(obs["ego"]), first[i])
+    rows = expert_rollouts("traffic", env_seeds=[1000, 1001, 1002], env_config=config)
+    assert [r.seed for r in rows] == [1000, 1001, 1002]
+    assert all(r.steps == 30 and not r.crashed for r in rows)
+    # x travelled: about 3 s at 20-30 m/s
+    assert all(50 < r.distance < 100 for r in rows), [r.distance for r in rows]
+    again = expert_rollouts("traffic", env_seeds=[1001], env_config=config)
+    assert again[0].distance == rows[1].distance  # seeded: the same episode

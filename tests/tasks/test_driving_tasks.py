@@ -244,3 +244,32 @@ def test_turn_records_and_shows_in_the_viewer(tmp_path, capsys):
     assert float(demos["pixels"].float().mean()) > 50  # real frames, not black
     for episode in (0, 1):
         _assert_the_viewer_shows_frames(out, tmp_path / f"turn{episode}.png", episode=episode)
+
+
+def test_distance_is_measured_until_the_first_crash_and_logged_per_batch():
+    """Table 2's metric: x travelled in each env's first episode, until it ends (a crash or
+    off the road) or the horizon; the env that autoresets after its crash does not add the
+    distance of its next episode. The same numbers serve the training batches' learning curve."""
+    task = load_task(_env_config("traffic", frame={"width": 32, "height": 16}, horizon=30))
+    env = task.make_env(batch_size=2, seed=0, latent=make_latent({"dim": 1}, seed=0))
+    # env 0 straight ahead, env 1 full steering to the left: off the road within 30 steps
+    steer = torch.tensor([[0.0, 0.0], [0.0, -1.0]])
+    rollout = env.rollout(30, lambda td: td.set("action", steer), break_when_any_done=False)
+    rollout.set("code_index", rollout["latent"].argmax(-1))
+    ends = rollout["next", "done"][..., 0]
+    assert not ends[0, :-1].any() and ends[1].any()
+    first_end = int(ends[1].long().argmax())
+    x = driving.EGO_FIELDS.index("x")
+    expected = [
+        float(rollout["next", "ego"][0, -1, x] - rollout["ego"][0, 0, x]),
+        float(rollout["next", "ego"][1, first_end, x] - rollout["ego"][1, 0, x]),
+    ]
+    metrics = task.mode_metrics(rollout, rollout["code_index"][:, 0], 1)
+    assert metrics["distances"] == pytest.approx(expected, abs=0.01)
+    assert metrics["crash_rate"] == 0.5 and expected[0] > 60 > expected[1] > 0
+    assert metrics["mean_distance"] == pytest.approx(np.mean(expected), abs=1e-4)
+    assert metrics["median_distance"] == pytest.approx(np.median(expected), abs=1e-4)
+    assert metrics["std_distance"] == pytest.approx(np.std(expected), abs=1e-4)
+    batch = task.rollout_metrics(rollout)
+    assert batch == {k: metrics[k] for k in batch}
+    assert set(batch) == {"crash_rate", "mean_distance", "median_distance", "std_distance"}

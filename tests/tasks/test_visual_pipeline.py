@@ -242,6 +242,36 @@ def test_the_visual_presets_build(name):
     assert "state_value" in nets.value(td.clone()).keys()
 
 
+def test_a_profile_cuts_one_task_only_through_its_budget_file():
+    """configs/budget/<profile>_<env>.yaml: cpu_traffic cuts traffic's envs and iterations;
+    pass under the same profile keeps its own (no budget file for it)."""
+
+    def composed(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            return compose("config", overrides=list(overrides))
+
+    traffic, traffic_cpu = (
+        composed("experiment=traffic"),
+        composed("experiment=traffic", "profile=cpu"),
+    )
+    assert (traffic.env.n_envs, traffic.trainer.iterations) == (10, 150)
+    assert (traffic_cpu.env.n_envs, traffic_cpu.trainer.iterations) == (4, 40)
+    assert traffic_cpu.trainer.critic_steps == 5  # the cpu profile's cut, before the budget's
+    assert traffic_cpu.trainer.posterior_steps == 0  # no code: nothing for Q to infer
+    pass_cpu = composed("experiment=pass", "profile=cpu")
+    assert (pass_cpu.env.n_envs, pass_cpu.trainer.iterations) == (10, 60)
+    assert composed("experiment=traffic_bc", "profile=quick").env.horizon == 20
+    # reward augmentation is a config group: lane_speed on traffic, none elsewhere
+    assert traffic.trainer.lambda_env == 1.0 and pass_cpu.trainer.lambda_env == 0.0
+    assert composed("experiment=traffic", "reward_augmentation=none").trainer.lambda_env == 0.0
+    assert composed("experiment=pass", "reward_augmentation=lane_speed").trainer.lambda_env == 1.0
+    # every Table 2 row builds its task and networks (a 1-value code)
+    for row in ("traffic", "traffic_no_wgan", "traffic_no_ra", "traffic_no_rb", "traffic_gail"):
+        cfg = composed(f"experiment={row}")
+        assert build_task(cfg).scenario == "traffic" and cfg.latent.dim == 1
+        assert cfg.eval.seed_offset == 1_000_000 and cfg.trainer.lambda_info == 0.0
+
+
 # ------------------------------------------------------------------ the ego sequence
 def _rollout(n: int = 3, steps: int = 5) -> TensorDict:
     ego = torch.arange(n * steps * 8, dtype=torch.float32).view(n, steps, 8)

@@ -29,6 +29,16 @@ def reproduced(tmp_path_factory):
     return _quick_reproduction(tmp_path_factory.mktemp("reproduce"), "pass")
 
 
+@pytest.fixture
+def no_training(monkeypatch):
+    """Any training in the test is an error: what it runs must come from complete runs."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("infogail-reproduce trained a run it should have skipped")
+
+    monkeypatch.setattr(reproduce, "run_training", refuse)
+
+
 def _results(out):
     return (out / "results.md").read_text()
 
@@ -96,17 +106,13 @@ def test_results_md_holds_every_table_and_figure(reproduced):
     assert wall.count("| trained |") == 3 and "| **total** |" in wall
 
 
-def test_a_second_invocation_trains_nothing(reproduced, monkeypatch):
+def test_a_second_invocation_trains_nothing(reproduced, no_training):
     out, _, argv = reproduced
     metrics = sorted(out.glob("runs/*/seed0/metrics.json"))
     before = {p: p.stat().st_mtime_ns for p in metrics}
     cache = out / "table1" / "pass_seed0.json"
     cache_before = cache.stat().st_mtime_ns
 
-    def no_training(*args, **kwargs):
-        raise AssertionError("infogail-reproduce retrained a complete run")
-
-    monkeypatch.setattr(reproduce, "run_training", no_training)
     assert reproduce.main(argv) == 0
     assert {p: p.stat().st_mtime_ns for p in metrics} == before
     assert cache.stat().st_mtime_ns == cache_before  # the baselines came from the cache
@@ -153,7 +159,7 @@ def test_train_only_trains_the_chosen_algos_and_writes_no_results(reproduced, tm
 
 
 def test_results_only_writes_the_complete_runs_and_lists_the_missing(
-    reproduced, tmp_path, monkeypatch
+    reproduced, tmp_path, no_training
 ):
     import shutil
 
@@ -162,10 +168,6 @@ def test_results_only_writes_the_complete_runs_and_lists_the_missing(
     shutil.copytree(out, copy)
     (copy / "runs" / "pass_gail" / "seed0" / "metrics.json").unlink()  # GAIL seed 0 unfinished
 
-    def no_training(*args, **kwargs):
-        raise AssertionError("--results-only trained a run")
-
-    monkeypatch.setattr(reproduce, "run_training", no_training)
     argv = ["--profile", "quick", "--tasks", "pass", "--seeds", "0", "7", "--out", str(copy)]
     assert reproduce.main([*argv, "--data-root", str(data), "--results-only"]) == 0
     text = (copy / "results.md").read_text()
@@ -244,15 +246,11 @@ def test_traffic_results_hold_table2_the_expert_targets_and_curves(reproduced_tr
     assert "![traffic learning curves](figures/traffic/learning_curves.png)" in text
 
 
-def test_traffic_rows_are_validated_and_resume_trains_nothing(reproduced_traffic, monkeypatch):
+def test_traffic_rows_are_validated_and_resume_trains_nothing(reproduced_traffic, no_training):
     out, _, argv = reproduced_traffic
     cache = out / "table2" / "expert_seed0.json"
     before = cache.stat().st_mtime_ns
 
-    def no_training(*args, **kwargs):
-        raise AssertionError("infogail-reproduce retrained a complete run")
-
-    monkeypatch.setattr(reproduce, "run_training", no_training)
     assert reproduce.main(argv) == 0
     assert cache.stat().st_mtime_ns == before  # the expert row came from its cache
     assert reproduce.experiment_name("traffic", "no_rb") == "traffic_no_rb"

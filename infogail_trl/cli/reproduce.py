@@ -493,9 +493,10 @@ def table1(
         return split[0], split[1]
 
     tables = []
+    demo_key = _file_key(demo_path)  # hashed once per task, not once per seed
     for run in infogail:
         key = {
-            "demos": _file_key(demo_path),
+            "demos": demo_key,
             "heldout_share": task.heldout_share,
             "split_seed": int(cfg.env.demos.get("split_seed", 0)),
             "methods": list(METHODS),

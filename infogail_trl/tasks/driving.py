@@ -373,15 +373,17 @@ class DrivingTask(Task):
             num_codes=num_codes,
             num_modes=len(self.mode_names),
         )
-        metrics.update(_distance_metrics(ego, alive))
-        metrics["distances"] = [round(d, 2) for d in _distances(ego)]
+        distances = _distances(ego)
+        metrics.update(distance_metrics(distances, [not ok for ok in alive]))
+        metrics["distances"] = [round(d, 2) for d in distances]
         metrics["mode_names"] = list(self.mode_names)
         return metrics
 
     def rollout_metrics(self, batch: TensorDictBase) -> dict[str, float]:
         """``mean_distance`` and ``crash_rate`` of the first episode of each env of a training
         batch (the collector resets the envs at each batch): the learning curve of Table 2."""
-        return _distance_metrics(*_episode_egos(batch))
+        ego, alive = _episode_egos(batch)
+        return distance_metrics(_distances(ego), [not ok for ok in alive])
 
     def trajectories(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
         """Per rollout: ``ego`` ``[n, T + 1, 8]``, ``code_index``, ``length`` (rows of its first
@@ -473,11 +475,6 @@ def _episode_ends(rollout: TensorDictBase, rows: int) -> tuple[torch.Tensor, tor
 def _distances(ego: Sequence[torch.Tensor]) -> list[float]:
     x = EGO_FIELDS.index("x")
     return [float(e[-1, x] - e[0, x]) for e in ego]
-
-
-def _distance_metrics(ego: Sequence[torch.Tensor], alive: Sequence[bool]) -> dict[str, float]:
-    """:func:`~infogail_trl.evaluation.ablation.distance_metrics` of the episodes' egos."""
-    return distance_metrics(_distances(ego), [not ok for ok in alive])
 
 
 def _episode_egos(rollout: TensorDictBase) -> tuple[list[torch.Tensor], list[bool]]:

@@ -116,6 +116,21 @@ def test_eval_compare_and_table(runs, tmp_path, capsys):
     assert "| infogail | 0 |" in table and "gail mean" in table
 
 
+def test_eval_feedback_table(runs, capsys):
+    """Circles' expert steers by its position: its action follows observation[0]."""
+    run = str(runs["circles"])
+    assert evaluate.main(["--feedback", "observation:0:0.5", run, str(runs["circles_bc"])]) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith(f"| {run} |")]
+    assert len(rows) == 1
+    cells = [float(c) for c in rows[0].strip(" |").split(" | ")[1:]]
+    assert len(cells) == 6 and all(-1.0 <= c <= 1.0 for c in cells[:2]) and cells[0] != 0.0
+    with pytest.raises(SystemExit):
+        evaluate.main(["--feedback", "observation:first:0.5", run])
+    assert "KEY:INDEX:SHIFT" in capsys.readouterr().err
+    assert evaluate.main(["--feedback", "aux:0:0.1", run]) == 2
+    assert "no key 'aux'" in capsys.readouterr().err
+
+
 def test_eval_of_a_missing_run_fails_cleanly(tmp_path, capsys):
     assert evaluate.main([str(tmp_path / "nope")]) == 2
     assert "not a run folder" in capsys.readouterr().err

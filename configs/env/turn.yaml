@@ -33,3 +33,6 @@ demos:
   path: data/demos/turn_e${env.demos.episodes_per_mode}_h${env.horizon}_s${env.demos.seed}.mcap
   episodes_per_mode: 40
   seed: 0
+  # labels (not set: executed): the recorded action is the one executed (the expert's command
+  # + its OU noise) or, with +env.demos.labels=intended, the command alone (DART-style labels
+  # that show the corrections; give such demos another path)

@@ -3,6 +3,7 @@
 infogail-eval RUN_DIR                       # metrics.json + report.md + figures/ in RUN_DIR
 infogail-eval --compare BC_RUN GAIL_RUN INFOGAIL_RUN --out figure2.png
 infogail-eval --table RUN [RUN ...]         # a markdown table of the runs' metrics.json
+infogail-eval --feedback aux:0:0.1667 RUN   # does the action follow aux[0] (speed / 30) +-5 m/s?
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-__all__ = ["evaluate_run", "compare_runs", "metrics_table", "main"]
+__all__ = ["evaluate_run", "compare_runs", "metrics_table", "feedback_table", "main"]
 
 #: Columns of ``--table``; a task's ``summary_metrics`` go after the first three.
 TABLE_COLUMNS = (
@@ -137,12 +138,78 @@ def metrics_table(run_dirs: Sequence[str | Path]) -> str:
     return "\n".join(lines)
 
 
+def feedback_table(
+    run_dirs: Sequence[str | Path],
+    *,
+    key: str,
+    index: int,
+    shift: float,
+    action_index: int = 0,
+    states: int = 1000,
+    seed: int = 0,
+) -> str:
+    """A markdown table: per run, whether its demonstrations' action ``action_index`` follows
+    ``key[index]`` (correlation over all pairs and within episodes) and whether its policy does
+    (the mean action, and its mean change when ``key[index]`` of ``states`` training pairs,
+    drawn with ``seed``, is shifted by +-``shift``; the policy holds code 0).
+    """
+    from infogail_trl.evaluation.feedback import (
+        action_input_correlation,
+        input_response,
+        mean_action,
+    )
+    from infogail_trl.experiment import load_run
+
+    lines = [
+        f"| run | demos: corr(action[{action_index}], {key}[{index}]) | within episodes "
+        f"| expert mean action[{action_index}] | policy mean action[{action_index}] "
+        f"| policy change at +{shift:g} | at -{shift:g} |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for run_dir in run_dirs:
+        run = load_run(run_dir)
+        demos = run.expert("train")
+        picked = torch.randperm(demos.shape[0], generator=torch.Generator().manual_seed(seed))
+        sample = demos[picked[:states]].clone()
+        sample.set(run.latent.out_key, run.latent.one_hot(0).expand(sample.shape[0], -1))
+        corr = action_input_correlation(demos, key=key, index=index, action_index=action_index)
+        within = action_input_correlation(
+            demos, key=key, index=index, action_index=action_index, group_key="episode"
+        )
+        policy_mean = mean_action(run.policy, sample)[:, action_index].mean()
+        up, down = input_response(run.policy, sample, key=key, index=index, shifts=[shift, -shift])
+        cells = (corr, within, sample["action"][:, action_index].mean(), policy_mean)
+        cells += (up[action_index], down[action_index])
+        lines.append(f"| {run_dir} | " + " | ".join(f"{float(c):+.3f}" for c in cells) + " |")
+    return "\n".join(lines)
+
+
+def _feedback_spec(text: str) -> tuple[str, int, float, int]:
+    """``KEY:INDEX:SHIFT[:ACTION]`` of ``--feedback``."""
+    parts = text.split(":")
+    try:
+        if len(parts) not in (3, 4):
+            raise ValueError
+        action = int(parts[3]) if len(parts) == 4 else 0
+        return parts[0], int(parts[1]), float(parts[2]), action
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--feedback: expected KEY:INDEX:SHIFT[:ACTION] (e.g. aux:0:0.1667), got {text!r}"
+        ) from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point of ``infogail-eval``."""
     parser = argparse.ArgumentParser(prog="infogail-eval", description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", help="run folder(s) written by infogail-train")
     parser.add_argument("--compare", action="store_true", help="draw one comparison figure")
     parser.add_argument("--table", action="store_true", help="print a markdown metrics table")
+    parser.add_argument(
+        "--feedback",
+        type=_feedback_spec,
+        metavar="KEY:INDEX:SHIFT[:ACTION]",
+        help="print whether the demos' and the policy's action follow one input (feedback_table)",
+    )
     parser.add_argument("--out", default="figure2.png", help="output PNG of --compare")
     parser.add_argument("--episodes-per-code", type=int, default=None)
     parser.add_argument("--seed", type=int, default=None)
@@ -151,6 +218,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.table:
             print(metrics_table(args.runs))
+        elif args.feedback:
+            key, index, shift, action = args.feedback
+            print(feedback_table(args.runs, key=key, index=index, shift=shift, action_index=action))
         elif args.compare:
             print(compare_runs(args.runs, args.out))
         else:

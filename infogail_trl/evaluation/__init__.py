@@ -21,6 +21,9 @@ matching, as the paper's Table 1 does. One job per module:
 - :mod:`~infogail_trl.evaluation.ablation`: the paper's Table 2 (rollout distance per ablation
   row, :func:`table2_rows`, :func:`table2_markdown`, :func:`table2_targets`) and its learning
   curves (:func:`read_scalar_curve`, :func:`learning_curves_figure`).
+- :mod:`~infogail_trl.evaluation.feedback`: does a policy respond to an input
+  (:func:`input_response`, e.g. its acceleration to its speed; :func:`mean_action`) and do the
+  demonstrations show that feedback (:func:`action_input_correlation`, within episodes).
 - :mod:`~infogail_trl.evaluation.report`: :func:`write_report` (``report.md``,
   ``metrics.json``).
 - :mod:`~infogail_trl.evaluation.circles`: the circles task's metrics (:func:`fit_circle`,
@@ -59,6 +62,7 @@ from infogail_trl.evaluation.driving import (
     training_progress_figure,
 )
 from infogail_trl.evaluation.evaluate import ModeMetrics, evaluate_codes
+from infogail_trl.evaluation.feedback import action_input_correlation, input_response, mean_action
 from infogail_trl.evaluation.figures import (
     compare_figure,
     new_figure,
@@ -126,6 +130,10 @@ __all__ = [
     "trajectory_figure",
     "trajectory_positions",
     "write_report",
+    # feedback diagnostics
+    "action_input_correlation",
+    "input_response",
+    "mean_action",
     # driving figures
     "LaneLine",
     "driving_compare_figure",

@@ -165,6 +165,8 @@ class DrivingExpert:
             self.ranges[name] = (low, high)
         self.noise = OUNoise(theta=noise_theta, sigma=list(noise_sigma), rng=self.rng)
         self.params: dict[str, float] = {}
+        #: the last call's action without the noise
+        self.intended = np.zeros(2, np.float32)
 
     def reset(self, env: Any) -> dict[str, float]:
         """Draw this demonstration's parameters (call after ``env.reset``); returns them."""
@@ -174,14 +176,17 @@ class DrivingExpert:
         return dict(self.params)
 
     def __call__(self, env: Any) -> np.ndarray:
-        """The action ``[acc, steer]`` in ``[-1, 1]^2`` (float32) for the env's current state."""
+        """The action ``[acc, steer]`` in ``[-1, 1]^2`` (float32) for the env's current state:
+        the controller's command plus the OU noise (what the car executes). The command alone
+        is kept as :attr:`intended` (the driver's correction, without its imprecision)."""
         env = env.unwrapped
         vehicle = env.vehicle
         acc, lane_id, offset = self._target(env)
         lane = env.road.network.get_lane((*vehicle.lane_index[:2], lane_id))
         steer = track_lateral(vehicle, lane, offset) / STEERING_RANGE
-        action = np.array([acc / _ACC_MAX, steer]) + self.noise.sample()
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
+        command = np.array([acc / _ACC_MAX, steer])
+        self.intended = np.clip(command, -1.0, 1.0).astype(np.float32)
+        return np.clip(command + self.noise.sample(), -1.0, 1.0).astype(np.float32)
 
     def mode_followed(self, ego: np.ndarray, env: Any) -> int:
         """The mode a whole episode's ``ego`` vectors ``[T, 8]`` followed (-1: none)."""

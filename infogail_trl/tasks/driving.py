@@ -82,6 +82,8 @@ __all__ = [
 #: Steps per second of every scenario (policy and simulation frequency).
 FREQUENCY = 10
 _STORED_KEYS = ("pixels", "pixels_small", "aux", "ego", "action")
+#: What a recorded ``action`` is (:func:`record_driving_demos`' ``labels``).
+ACTION_LABELS = ("executed", "intended")
 _FEATURE_OPTIONS = {"arch", "layer", "weights", "resize", "crop", "batch_size", "seed"}
 
 
@@ -327,6 +329,7 @@ class DrivingTask(Task):
                 },
                 sort_keys=True,
             ),
+            "labels": str(demos.get("labels", "executed")),
         }
 
     def ensure_demos(self, path: Path) -> Path:
@@ -563,9 +566,15 @@ def record_driving_demos(
     height: int = 110,
     small_size: int = 50,
     config: str = "{}",
+    labels: str = "executed",
     max_failures: int | None = None,
 ) -> dict[str, int]:
     """Record ``episodes_per_mode`` successful expert demonstrations of each mode of ``env``.
+
+    ``labels``: the recorded ``action`` is the one the car executed (``"executed"``: the
+    controller's command plus the expert's OU noise, as a person's recording holds), or the
+    command alone (``"intended"``: DART-style labels, Laskey et al. 2017: the noise still moves
+    the car, so the demonstrations show the corrections from where it put it).
 
     Modes alternate (0, 1, 0, 1, ...); a failed attempt (crash, off-road, wrong side or lane,
     shorter than ``horizon``) is not written and the mode is retried with its next attempt's
@@ -579,6 +588,8 @@ def record_driving_demos(
             f"{env} recorder: episodes_per_mode >= 1 and horizon >= 2 are required, got "
             f"{episodes_per_mode}, {horizon}"
         )
+    if labels not in ACTION_LABELS:
+        raise ValueError(f"{env} recorder: labels must be one of {ACTION_LABELS}, got {labels!r}")
     expert_ranges = dict(_parse_overrides(config).get("expert") or {})
     gym_config = _recording_gym_config(horizon=horizon, width=width, height=height, config=config)
     torch_env = make_driving_env(env, config=gym_config, small_size=small_size)
@@ -595,7 +606,9 @@ def record_driving_demos(
                     expert = make_driving_expert(
                         env, mode=mode, seed=expert_seed, params=expert_ranges
                     )
-                    episode = _expert_episode(torch_env, gym_env, expert, env_seed, horizon)
+                    episode = _expert_episode(
+                        torch_env, gym_env, expert, env_seed, horizon, labels=labels
+                    )
                     if episode is not None:
                         writer.write_episode(episode)
                         break
@@ -611,15 +624,25 @@ def record_driving_demos(
 
 
 def _expert_episode(
-    torch_env: TransformedEnv, gym_env: Any, expert: Any, env_seed: int, horizon: int
+    torch_env: TransformedEnv,
+    gym_env: Any,
+    expert: Any,
+    env_seed: int,
+    horizon: int,
+    *,
+    labels: str = "executed",
 ) -> TensorDictBase | None:
-    """One expert episode through the torchrl env, or ``None`` when it failed."""
+    """One expert episode through the torchrl env, or ``None`` when it failed; its ``action``
+    is the executed one or the expert's :attr:`~DrivingExpert.intended` one (``labels``)."""
     torch_env.set_seed(env_seed)
     td = torch_env.reset()
     expert.reset(gym_env)
+    intended = []
 
     def policy(tensordict: TensorDictBase) -> TensorDictBase:
-        return tensordict.set("action", torch.as_tensor(expert(gym_env)))
+        action = torch.as_tensor(expert(gym_env))
+        intended.append(torch.as_tensor(expert.intended))
+        return tensordict.set("action", action)
 
     with torch.no_grad():
         traj = torch_env.rollout(horizon, policy, auto_reset=False, tensordict=td)
@@ -629,6 +652,8 @@ def _expert_episode(
     if expert.mode_followed(ego, gym_env) != expert.mode:
         return None
     keep = traj.select(*_STORED_KEYS)
+    if labels == "intended":
+        keep.set("action", torch.stack(intended).to(keep.get("action").dtype))
     for key in ("reward", "done", "terminated", "truncated"):
         keep.set(("next", key), traj.get(("next", key)))
     keep.set("mode", torch.full((horizon,), expert.mode, dtype=torch.long))
@@ -646,6 +671,7 @@ def _recorder_metadata(
     height: int,
     small_size: int,
     config: str,
+    labels: str,
 ) -> dict[str, Any]:
     expert = make_driving_expert(env, mode=0, params=_parse_overrides(config).get("expert") or {})
     return {
@@ -661,6 +687,7 @@ def _recorder_metadata(
             "name": type(expert).__name__,
             "ranges": {k: list(v) for k, v in expert.ranges.items()},
             "noise": {"theta": expert.noise.theta, "sigma": expert.noise.sigma.tolist()},
+            "labels": labels,
             "episodes_per_mode": episodes_per_mode,
         },
         "mode_names": list(expert.MODE_NAMES),
@@ -688,6 +715,12 @@ def _recorder(env: str, description: str, *, episodes: int, horizon: int) -> Rec
                 str,
                 "{}",
                 'JSON overrides: {"scenario": {highway-env config}, "expert": {ranges}}',
+            ),
+            RecorderOption(
+                "labels",
+                str,
+                "executed",
+                "recorded action: executed (command + noise) or intended (the command)",
             ),
         ),
         metadata=partial(_recorder_metadata, env),
@@ -746,8 +779,9 @@ def ensure_driving_demos(path: str | os.PathLike[str], *, env: str, **options: A
                 "record it with the task's frame sizes"
             )
         return path
-    if stored.get("env") != env or stored.get("config") != wanted:
-        have = stored.get("config") or {}
+    # a file recorded before an option existed was recorded with that option's default
+    have = {**get_recorder(env).resolve({}), **(stored.get("config") or {})}
+    if stored.get("env") != env or have != wanted:
         diff = [f"env: file has {stored.get('env')!r}, requested {env!r}"] * (
             stored.get("env") != env
         ) + [

@@ -16,7 +16,7 @@ from torchvision.transforms.v2.functional import resize_image
 
 import infogail_trl.tasks.driving as driving
 from infogail_trl.cli.record import main as record_main
-from infogail_trl.data import DemoWriter, demo_info, load_demos, record_demos
+from infogail_trl.data import DemoWriter, demo_info, load_demos, read_demo_metadata, record_demos
 from infogail_trl.tasks import load_task, make_latent
 from infogail_trl.tasks.driving import PassTask, TurnTask, record_driving_demos
 
@@ -146,9 +146,11 @@ def test_failed_demonstrations_are_never_written(tmp_path):
 def test_failures_are_retried_with_new_seeds(tmp_path, monkeypatch):
     real, calls = driving._expert_episode, []
 
-    def flaky(torch_env, gym_env, expert, env_seed, horizon):
+    def flaky(torch_env, gym_env, expert, env_seed, horizon, **options):
         calls.append(env_seed)
-        return None if len(calls) % 2 else real(torch_env, gym_env, expert, env_seed, horizon)
+        if len(calls) % 2:
+            return None
+        return real(torch_env, gym_env, expert, env_seed, horizon, **options)
 
     monkeypatch.setattr(driving, "_expert_episode", flaky)
     with DemoWriter(tmp_path / "p.mcap", metadata={"mode_names": ["left", "right"]}) as w:
@@ -163,11 +165,11 @@ def test_failures_are_retried_with_new_seeds(tmp_path, monkeypatch):
 def test_an_interrupted_recording_keeps_its_complete_demonstrations(tmp_path, monkeypatch):
     real, calls = driving._expert_episode, []
 
-    def interrupted(*args):
+    def interrupted(*args, **options):
         calls.append(1)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return real(*args)
+        return real(*args, **options)
 
     monkeypatch.setattr(driving, "_expert_episode", interrupted)
     out = tmp_path / "pass.mcap"
@@ -175,6 +177,27 @@ def test_an_interrupted_recording_keeps_its_complete_demonstrations(tmp_path, mo
         record_demos(out, env="pass", episodes_per_mode=5, horizon=60, width=32, height=16)
     demos = load_demos(out)
     assert demos["episode"].unique().tolist() == [0, 1] and demos.shape[0] == 120
+
+
+def test_intended_labels_are_the_commands_the_noise_moved_the_car_away_from(tmp_path):
+    """Same seeds, same drive: the frames and aux agree, only the recorded action differs."""
+    options = dict(env="pass", episodes_per_mode=1, horizon=60, width=32, height=16)
+    record_demos(tmp_path / "executed.mcap", **options)
+    record_demos(tmp_path / "intended.mcap", labels="intended", **options)
+    executed, intended = (
+        load_demos(tmp_path / "executed.mcap"),
+        load_demos(tmp_path / "intended.mcap"),
+    )
+    for key in ("pixels", "aux", "ego"):
+        torch.testing.assert_close(intended[key], executed[key])
+    steps = executed["step"].reshape(-1) < 59  # aux at t + 1 holds the action applied at t
+    applied = executed["aux"][1:, 1:3][steps[:-1]]
+    torch.testing.assert_close(executed["action"][:-1][steps[:-1]], applied)
+    noise = (intended["action"] - executed["action"]).abs()
+    assert 0.01 < noise.mean() < 0.2  # the OU noise: sigma 0.06 / 0.08 per step, theta 0.3
+    assert read_demo_metadata(tmp_path / "intended.mcap")["expert"]["labels"] == "intended"
+    with pytest.raises(ValueError, match="labels must be one of"):
+        record_demos(tmp_path / "bad.mcap", labels="noisy", **options)
 
 
 def test_ensure_demos_records_once_then_checks_the_config(tmp_path):
@@ -195,6 +218,23 @@ def test_ensure_demos_records_once_then_checks_the_config(tmp_path):
     other = {**cfg, "demos": {**cfg["demos"], "seed": 2}}
     with pytest.raises(ValueError, match="seed: file has 1, requested 2"):
         TurnTask(other).ensure_demos(path)
+    dart = {**cfg, "demos": {**cfg["demos"], "labels": "intended"}}
+    with pytest.raises(ValueError, match="labels: file has 'executed', requested 'intended'"):
+        TurnTask(dart).ensure_demos(path)
+
+
+def test_a_file_recorded_before_an_option_existed_has_its_default(tmp_path):
+    from infogail_trl.data import get_recorder
+    from infogail_trl.tasks.driving import ensure_driving_demos
+
+    path = tmp_path / "old.mcap"
+    options = {"episodes_per_mode": 1, "horizon": 40, "seed": 0, "width": 32, "height": 16}
+    older = {k: v for k, v in get_recorder("pass").resolve(options).items() if k != "labels"}
+    with DemoWriter(path, metadata={"recorder": {"env": "pass", "config": older}}) as w:
+        w.write_episode(TensorDict(action=torch.zeros(3, 2), batch_size=[3]))
+    assert ensure_driving_demos(path, env="pass", **options) == path  # labels: executed
+    with pytest.raises(ValueError, match="labels: file has 'executed', requested 'intended'"):
+        ensure_driving_demos(path, env="pass", **options, labels="intended")
 
 
 def test_a_human_recording_of_the_same_frames_is_the_tasks_demos(tmp_path):

@@ -908,8 +908,8 @@ def record_human_with_options(
 
     ``options`` are the driving recorder's settings (``episodes_per_mode``, ``horizon``,
     ``seed``, ``width``, ``height``, ``small_size``, ``config``: the JSON overrides, whose
-    ``"scenario"`` part configures the env); the person records ``episodes_per_mode`` times the
-    number of modes, and may stop earlier.
+    ``"scenario"`` part configures the env; ``labels`` must be ``"executed"``); the person
+    records ``episodes_per_mode`` times the number of modes, and may stop earlier.
 
     Example:
         >>> from infogail_trl.recording.human import record_human_with_options
@@ -926,6 +926,12 @@ def record_human_with_options(
             )
         mode_names = _driving_mode_names(name)
     per_mode = int(options.pop("episodes_per_mode", 10))
+    labels = options.pop("labels", "executed")
+    if labels != "executed":
+        raise ValueError(
+            f"record_human_with_options: labels={labels!r}: a person's recording holds the "
+            "executed actions only (labels='executed'); 'intended' is the scripted experts'"
+        )
     overrides = options.pop("config", None) or "{}"
     parsed = json.loads(overrides) if isinstance(overrides, str) else dict(overrides)
     if not isinstance(parsed, dict):
@@ -937,7 +943,7 @@ def record_human_with_options(
     if unknown:
         raise TypeError(
             f"record_human_with_options: unknown option(s) {unknown}; known: "
-            f"{sorted(known | {'episodes_per_mode', 'config'})}"
+            f"{sorted(known | {'episodes_per_mode', 'config', 'labels'})}"
         )
     return record_human(
         env,

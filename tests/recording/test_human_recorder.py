@@ -353,6 +353,8 @@ def test_cli_options_and_a_session_quit_at_once(tmp_path):
     assert meta["env_config"]["config"]["lead_speed"] == [15.0, 15.0]
     with pytest.raises(TypeError, match="unknown option"):
         record_human_with_options("pass", tmp_path / "x.mcap", {"speed": 1.0})
+    with pytest.raises(ValueError, match="labels='intended'.*executed actions only"):
+        record_human_with_options("pass", tmp_path / "x.mcap", {"labels": "intended"})
 
 
 class NoWaitClock:

@@ -259,9 +259,13 @@ def test_multiasync_yields_one_workers_whole_episodes() -> None:
             assert_whole_episodes(batch)
         set_loc_bias(policy, 7.0)
         collector.update_policy_weights_()
-        # batches already collected (at most one per worker) may predate the update
-        later = [bool((next(iterator)["loc"] == 7.0).all()) for _ in range(4)]
-        assert later[-2:] == [True, True]
+        # Batches begun before the update predate it. Their number is not bounded by the worker
+        # count: a worker whose put times out on the one-slot queue collects on (torchrl's
+        # runner), so a loaded machine sees more of them. What must hold: the update arrives.
+        later = []
+        while len(later) < 12 and later[-2:] != [True, True]:
+            later.append(bool((next(iterator)["loc"] == 7.0).all()))
+        assert later[-2:] == [True, True], f"after the update, all-7 batches: {later}"
     assert new_children(before) == set()
 
 

@@ -3,7 +3,8 @@
     infogail-reproduce --profile cpu                    # docs/results/cpu/results.md
     infogail-reproduce --profile quick --tasks pass --seeds 0 --out /tmp/quick
     infogail-reproduce --profile cpu --dry-run          # what would be trained, what is done
-    infogail-reproduce --profile cpu --seeds 1 --algos gail bc --train-only  # share the training
+    infogail-reproduce --profile cpu --seeds 1 --algos gail bc --train-only  # these runs only
+    infogail-reproduce --profile cpu --train-only &  # twice: two processes share the runs
     infogail-reproduce --profile cpu --results-only     # results.md of the runs done so far
     infogail-reproduce --profile faithful device=cuda   # hydra overrides for every run
 
@@ -14,7 +15,10 @@ with the config ``experiment=<task>[_<algo>] profile=<profile> seed=<N>`` (what
 use); ``OUT`` is ``--out``, by default ``docs/results/<profile>``. A run whose
 ``metrics.json`` is complete is skipped (``--force`` retrains it), one with a ``checkpoint.pt``
 and no complete metrics continues from it, and an existing run trained with another config is
-an error naming the fields: the command is resumable across sessions.
+an error naming the fields: the command is resumable across sessions. The process training a
+run holds its folder's ``training.lock``: two identical commands share the runs out (with
+``--train-only`` each passes over what the other holds; without, the runs held elsewhere are
+waited for before the results are written).
 
 InfoGAIL runs train in stages (``--progress-points``): BC initialisation, evenly spaced
 iterations, the end, each stage a resume of the previous checkpoint, evaluated after it
@@ -51,6 +55,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from filelock import FileLock, Timeout
 from omegaconf import DictConfig, OmegaConf
 
 from infogail_trl._atomic import atomic_write_text
@@ -68,6 +73,7 @@ __all__ = [
     "TaskPlan",
     "PlannedRun",
     "ReproduceError",
+    "RunHeldElsewhere",
     "behaviour_markdown",
     "compose_run_config",
     "ensure_run",
@@ -78,6 +84,7 @@ __all__ = [
     "progress_points",
     "reproduce",
     "table1",
+    "train_runs",
 ]
 
 #: In the order of every table: the method, then its two baselines (pass, turn).
@@ -130,10 +137,19 @@ _LABELS = {
     "no_rb": "InfoGAIL\\RB",
 }
 _MANIFEST = "reproduce.json"
+#: Held (``flock``) by the process training a run, in its folder; the OS drops it when that
+#: process ends, however it ends.
+_LOCK = "training.lock"
+#: Seconds between looks at runs that another process is training (without ``--train-only``).
+_WAIT_S = 30.0
 
 
 class ReproduceError(RuntimeError):
     """An output folder or run folder that this command must not reuse as it is."""
+
+
+class RunHeldElsewhere(ReproduceError):
+    """Another process is training this run (it holds the run folder's lock)."""
 
 
 _START = [time.perf_counter()]
@@ -362,19 +378,82 @@ def _stage_config(run: PlannedRun, iterations: int, resume: Path | None) -> Dict
 def ensure_run(run: PlannedRun, *, force: bool = False) -> bool:
     """Train ``run`` unless it is complete; returns whether anything was trained.
 
-    ``force`` deletes its folder first. A folder with a checkpoint and no complete metrics
-    continues from the checkpoint. Each stage (:attr:`PlannedRun.stages`) is a
-    :func:`~infogail_trl.cli.train.run_training` to that many iterations, resuming the previous
-    stage's checkpoint; a staged run's evaluation after each stage is kept as
-    ``progress/iter_<k>.pt`` (trajectories) and ``.json`` (metrics), and its ``metrics.json``
-    reports the stages' summed ``train_wall_time_s``. ``reproduce.json`` in the folder records
-    the wall time of what this call ran (training and evaluations).
+    The training holds the run folder's lock (``training.lock``, an OS file lock: released
+    when the process ends, however it ends); a run another process holds raises
+    :class:`RunHeldElsewhere`, so processes that plan the same runs share them out instead of
+    training one twice. ``force`` deletes the folder's contents first. A folder with a
+    checkpoint and no complete metrics continues from the checkpoint. Each stage
+    (:attr:`PlannedRun.stages`) is a :func:`~infogail_trl.cli.train.run_training` to that many
+    iterations, resuming the previous stage's checkpoint; a staged run's evaluation after each
+    stage is kept as ``progress/iter_<k>.pt`` (trajectories) and ``.json`` (metrics), and its
+    ``metrics.json`` reports the stages' summed ``train_wall_time_s``. ``reproduce.json`` in
+    the folder records the wall time of what this call ran (training and evaluations).
     """
-    if force and run.run_dir.exists():
-        shutil.rmtree(run.run_dir)
-    run.check_config()
-    if run.complete():
-        return False
+    if not force:
+        run.check_config()
+        if run.complete():
+            return False
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(run.run_dir / _LOCK, timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise RunHeldElsewhere(
+            f"{run.name}: another process is training it (it holds {lock.lock_file})"
+        ) from None
+    try:
+        if force:
+            _clear_run_dir(run.run_dir)
+        run.check_config()  # again: the holder before us may have written it
+        return not run.complete() and _train_stages(run)
+    finally:
+        lock.release()
+
+
+def train_runs(runs: Sequence[PlannedRun], *, force: bool = False, wait: bool = True) -> set[str]:
+    """:func:`ensure_run` every run in turn; returns the names of those it trained.
+
+    A run that another process is training is passed over; with ``wait`` it is waited for
+    once the others are done (and trained here if that process ended without finishing it),
+    so ``runs`` are all complete on return. ``force`` retrains what this call reaches first,
+    not what it waited for.
+
+    Example:
+        >>> train_runs([])
+        set()
+    """
+    trained: set[str] = set()
+    pending, told = list(runs), set()
+    while pending:
+        held = []
+        for run in pending:
+            try:
+                if ensure_run(run, force=force):
+                    trained.add(run.name)
+                else:
+                    _log(f"{run.name}: complete, skipped ({run.run_dir / 'metrics.json'})")
+            except RunHeldElsewhere as err:
+                if run.name not in told:
+                    _log(f"{err}: {'waiting for it' if wait else 'left to it'}")
+                    told.add(run.name)
+                held.append(run)
+        if not wait or not held:
+            break
+        time.sleep(_WAIT_S)
+        pending, force = held, False
+    return trained
+
+
+def _clear_run_dir(run_dir: Path) -> None:
+    """Delete what a run folder holds but its lock (``--force``)."""
+    for child in run_dir.iterdir():
+        if child.name == _LOCK:
+            continue
+        shutil.rmtree(child) if child.is_dir() else child.unlink()
+
+
+def _train_stages(run: PlannedRun) -> bool:
+    """Train ``run``'s missing stages (its folder's lock held); returns ``True``."""
     progress = run.run_dir / "progress"
     staged = len(run.stages) > 1
     timing = _read_json(run.run_dir / _MANIFEST) or {"wall_s": 0.0}
@@ -1197,8 +1276,10 @@ def reproduce(
     prints the plan, writes nothing, returns ``None``).
 
     ``train_only`` trains the planned runs (of ``algos`` only, if given) and stops there,
-    returning ``None``: to share the training among processes or machines (each its own
-    ``--algos`` or ``--seeds``); a later call without it writes ``results.md``.
+    returning ``None``: to share the training among processes, which pass over the runs
+    another one is training (:func:`train_runs`; machines that share no file locks give each
+    its own ``--algos`` or ``--seeds``); a later call without it writes ``results.md``, and
+    one that finds runs held waits for them.
     ``results_only`` trains nothing: ``results.md`` is written from the planned runs that are
     complete, and lists the others as not trained yet (a reproduction in progress).
 
@@ -1254,16 +1335,9 @@ def reproduce(
         return None
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / _MANIFEST, {"profile": profile})
-    trained = set()
     missing = [run for run in runs if results_only and not run.complete()]
     absent = {id(run) for run in missing}
-    for run in runs:
-        if results_only:
-            continue
-        if ensure_run(run, force=force):
-            trained.add(run.name)
-        else:
-            _log(f"{run.name}: complete, skipped ({run.run_dir / 'metrics.json'})")
+    trained = set() if results_only else train_runs(runs, force=force, wait=not train_only)
     runs = [run for run in runs if id(run) not in absent]
     if not runs:
         raise ReproduceError(f"{out}: no complete run to write results from (--results-only)")

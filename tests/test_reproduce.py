@@ -171,7 +171,7 @@ def test_results_only_writes_the_complete_runs_and_lists_the_missing(
     argv = ["--profile", "quick", "--tasks", "pass", "--seeds", "0", "7", "--out", str(copy)]
     assert reproduce.main([*argv, "--data-root", str(data), "--results-only"]) == 0
     text = (copy / "results.md").read_text()
-    assert "--results-only" in text
+    assert "--results-only" in text and f"--out {copy} " in text  # the command that made it
     missing = text.split("planned runs are not trained yet", 1)
     assert missing[0].rstrip().endswith("4") and "pass_gail seed0" in missing[1].split("\n", 1)[0]
     for algo in reproduce.ALGOS:

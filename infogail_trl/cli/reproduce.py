@@ -45,6 +45,7 @@ import hashlib
 import json
 import os
 import platform
+import shlex
 import shutil
 import sys
 import time
@@ -1250,9 +1251,13 @@ def _wall_markdown(runs: Sequence[PlannedRun], trained: set[str]) -> str:
     return "\n".join(lines)
 
 
-def _command(profile: str, tasks: Sequence[str], seeds: Sequence[int], extra: Sequence[str]) -> str:
+def _command(
+    profile: str, tasks: Sequence[str], seeds: Sequence[int], extra: Sequence[str], *, out: Path
+) -> str:
     words = ["infogail-reproduce", "--profile", profile, "--tasks", *tasks, "--seeds"]
     words += [str(s) for s in seeds]
+    if out != Path("docs") / "results" / profile:
+        words += ["--out", shlex.quote(str(out))]
     return " ".join([*words, *extra])
 
 
@@ -1347,7 +1352,11 @@ def reproduce(
         return None
 
     command = _command(
-        profile, tasks, [int(s) for s in seeds], [*overrides, *(["--results-only"] * results_only)]
+        profile,
+        tasks,
+        [int(s) for s in seeds],
+        [*overrides, *(["--results-only"] * results_only)],
+        out=out,
     )
     options = TABLE1_OPTIONS.get(profile, {})
     cfg = runs[0].config

@@ -6,6 +6,7 @@ a local two-CPU Ray instance and is skipped when ray is not installed.
 
 from __future__ import annotations
 
+import datetime
 import functools
 import multiprocessing
 import os
@@ -269,8 +270,13 @@ def test_multiasync_yields_one_workers_whole_episodes() -> None:
     assert new_children(before) == set()
 
 
-def test_ray_collector_local_cluster(multisync) -> None:
+def test_ray_collector_local_cluster(multisync, monkeypatch) -> None:
     ray = pytest.importorskip("ray")
+    # torchrl's Ray weight sync waits 60 s (a module constant) for the workers to join its
+    # process group; two workers importing torch on a loaded 2-core machine can take longer
+    from torchrl.weight_update import _ray as ray_weight_sync
+
+    monkeypatch.setattr(ray_weight_sync, "_DIST_TIMEOUT", datetime.timedelta(seconds=300))
     multisync_batch = multisync[3]
     children = child_pids()
     policy = new_policy()

@@ -15,7 +15,7 @@ trainer:
   critic_steps: 5
   critic_warmup_steps: 25
   critic_batch_size: 256
-  posterior_steps: 10
+  posterior_steps: 50
   posterior_batch_size: 256
   value_minibatch: 256
   fisher_stride: 5

@@ -40,10 +40,9 @@ trainer:
   critic_warmup_iterations: 5
   critic_batch_size: 256
   posterior_lr: 0.0001
-  posterior_steps: 10
+  posterior_steps: 50
   posterior_batch_size: 256
   lambda_info: 1.0
-  lambda_env: 0.0
   critic_reward: wgan
   critic_reward_scale: 0.1
   critic_reward_offset: 2.0
@@ -55,7 +54,8 @@ trainer:
   bc_batch_size: 256
   eval_every: 10
   checkpoint_every: 10
-  progress_bar: true
+  progress_bar: false
+  lambda_env: 0.0
   policy_optimizer: trpo
   gamma: 0.95
   gae_lambda: 0.97
@@ -129,6 +129,7 @@ eval:
   episodes_per_code: 20
   deterministic: false
   rollouts_during_training: false
+  seed_offset: 0
 logger:
   backend: csv
 profile_name: cpu

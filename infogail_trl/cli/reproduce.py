@@ -62,6 +62,7 @@ from omegaconf import DictConfig, OmegaConf
 from infogail_trl._atomic import atomic_write_text
 from infogail_trl._threads import torch_threads
 from infogail_trl.cli.train import CONFIG_DIR, RESUME_MUTABLE, config_differences, run_training
+from infogail_trl.data.digest import demo_content_sha256
 
 __all__ = [
     "ALGOS",
@@ -573,7 +574,9 @@ def table1(
         return split[0], split[1]
 
     tables = []
-    demo_key = _file_key(demo_path)  # hashed once per task, not once per seed
+    # the demonstrations by content (a metadata-only change of the recorder keeps the caches),
+    # hashed once per task, not once per seed
+    demo_key = {"name": demo_path.name, "messages_sha256": demo_content_sha256(demo_path)}
     for run in infogail:
         key = {
             "demos": demo_key,

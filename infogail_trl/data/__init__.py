@@ -11,6 +11,7 @@ Example:
 """
 
 from infogail_trl.data.buffer import demo_replay_buffer
+from infogail_trl.data.digest import demo_content_sha256
 from infogail_trl.data.errors import (
     DemoCorruptError,
     DemoFormatError,
@@ -60,6 +61,7 @@ __all__ = [
     "RecorderOption",
     "available_recorders",
     "count_demo_steps",
+    "demo_content_sha256",
     "demo_info",
     "demo_replay_buffer",
     "ensure_circles_demos",

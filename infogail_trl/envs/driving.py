@@ -37,7 +37,13 @@ Example:
 
 from __future__ import annotations
 
+import os
 from typing import Any
+
+# highway-env draws with pygame, whose SDL_Init turns SIGINT and SIGTERM into a quit event that
+# nothing reads: a process that has rendered a frame then ignores `kill` (measured: alive 3 s after
+# SIGTERM, gone with this hint). Keep the default signal handling unless the user asked otherwise.
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 import gymnasium as gym
 import numpy as np

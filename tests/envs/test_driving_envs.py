@@ -233,3 +233,43 @@ def test_traffic_reward_is_the_speed_along_the_lane():
     assert reward == pytest.approx(env.unwrapped.vehicle.speed / 10.0, rel=1e-3)
     assert info["rewards"] == {"lane_speed": pytest.approx(reward)}
     env.close()
+
+
+def test_a_process_that_rendered_a_frame_still_ends_on_sigterm(tmp_path):
+    """pygame's SDL turns SIGTERM into a quit event unless told not to: `kill` must end a
+    training process that has rendered frames (an env ran in it)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    script = tmp_path / "render_then_wait.py"
+    script.write_text(
+        textwrap.dedent(
+            """
+            import time
+            import gymnasium as gym
+            import infogail_trl.envs
+            env = gym.make("infogail_trl/Pass-v0")
+            env.reset(seed=0)
+            print("rendered", flush=True)
+            time.sleep(120)
+            """
+        )
+    )
+    env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
+    proc = subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        assert proc.stdout.readline().strip() == "rendered"
+        proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 30
+        while proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert proc.returncode == -signal.SIGTERM, "the process ignored SIGTERM"
+    finally:
+        proc.kill()
+        proc.wait()

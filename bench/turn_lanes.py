@@ -1,0 +1,71 @@
+"""Where turn rollouts lose their lane (a diagnostic, not a benchmark).
+
+For each code of a trained turn run (its ``eval_trajectories.pt``, written by the evaluation) and,
+with ``--demos``, for each mode of the expert demonstrations: how many episodes the task's
+classifier assigns to each lane (``turn_lane``: >= 90 % of the steps from the curve on), how
+many keep >= 90 % of their steps in one lane in the arc alone (x >= curve start, y > -radius) and
+in the exit straight alone (y <= -radius), and the lane changes from the curve on. Crashed
+episodes are counted like the others.
+
+    .venv/bin/python bench/turn_lanes.py --runs docs/results/cpu/runs/turn_infogail/seed1 \\
+        --demos data/demos/turn_e40_h100_s0.mcap
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterable
+
+import numpy as np
+import torch
+
+from infogail_trl.data import iter_episodes
+from infogail_trl.envs.driving import EGO_FIELDS, TurnEnv
+from infogail_trl.experts.driving import turn_lane
+
+_X, _Y, _LANE = (EGO_FIELDS.index(k) for k in ("x", "y", "lane"))
+_CONFIG = TurnEnv.default_config()
+CURVE_X, RADIUS = float(_CONFIG["straight"]), float(_CONFIG["radius"])
+
+
+def lane_summary(episodes: Iterable[np.ndarray]) -> dict[str, object]:
+    """Counts over ``episodes`` (each ``[T, len(EGO_FIELDS)]``), as the module docstring says."""
+    verdict, arc, exit_, changes = {0: 0, 1: 0, -1: 0}, {0: 0, 1: 0}, {0: 0, 1: 0}, []
+    for ego in episodes:
+        verdict[turn_lane(ego, curve_x=CURVE_X)] += 1
+        x, y, lane = ego[:, _X], ego[:, _Y], ego[:, _LANE]
+        for counts, part in ((arc, (x >= CURVE_X) & (y > -RADIUS)), (exit_, y <= -RADIUS)):
+            for k in (0, 1):
+                counts[k] += bool(part.any() and (lane[part] == k).mean() >= 0.9)
+        after = lane[x >= CURVE_X]
+        changes.append(int((np.diff(after) != 0).sum()) if len(after) > 1 else 0)
+    return {
+        "episodes": len(changes),
+        "classified (inner, outer, none)": (verdict[0], verdict[1], verdict[-1]),
+        "arc held (inner, outer)": (arc[0], arc[1]),
+        "exit held (inner, outer)": (exit_[0], exit_[1]),
+        "lane changes from the curve on (mean)": round(float(np.mean(changes)), 2),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", nargs="*", default=[], help="turn run folders")
+    parser.add_argument("--demos", help="a turn demonstration file")
+    args = parser.parse_args()
+    for run in args.runs:
+        t = torch.load(f"{run}/eval_trajectories.pt", weights_only=False)
+        ego, codes, length = t["ego"].numpy(), t["code_index"].numpy(), t["length"].numpy()
+        for code in np.unique(codes):
+            rows = [ego[e, : int(length[e]) + 1] for e in np.flatnonzero(codes == code)]
+            print(f"{run} code {code}: {lane_summary(rows)}")
+    if args.demos:
+        by_mode: dict[int, list[np.ndarray]] = {}
+        for episode in iter_episodes(args.demos, keys=["ego", "mode"]):
+            by_mode.setdefault(int(episode["mode"][0]), []).append(episode["ego"].numpy())
+        for mode, rows in sorted(by_mode.items()):
+            print(f"{args.demos} mode {mode}: {lane_summary(rows)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -35,8 +35,9 @@ def lane_summary(episodes: Iterable[np.ndarray]) -> dict[str, object]:
         verdict[turn_lane(ego, curve_x=CURVE_X)] += 1
         x, y, lane = ego[:, _X], ego[:, _Y], ego[:, _LANE]
         for counts, part in ((arc, (x >= CURVE_X) & (y > -RADIUS)), (exit_, y <= -RADIUS)):
-            for k in (0, 1):
-                counts[k] += bool(part.any() and (lane[part] == k).mean() >= 0.9)
+            held = turn_lane(ego[part], curve_x=-np.inf, min_steps=1)  # >= 90 % in one lane
+            if held >= 0:
+                counts[held] += 1
         after = lane[x >= CURVE_X]
         changes.append(int((np.diff(after) != 0).sum()) if len(after) > 1 else 0)
     return {

@@ -203,6 +203,7 @@ MODEL_KEYS = (
     "learn_std",
     "bounded",
     "head_init_std",
+    "policy_aux_index",
 )
 
 
@@ -271,6 +272,7 @@ def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
             bounded=bool(m.get("bounded", False)),
             layout=str(m.get("layout", "concat")),
             head_init_std=None if head_init_std is None else float(head_init_std),
+            aux_index=m.get("policy_aux_index"),
             **_conv_options(m, ""),
         ),
         value=make_value(

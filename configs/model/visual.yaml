@@ -22,6 +22,10 @@ critic_conv_channels: [32, 64, 128]
 critic_conv_strides: [2, 2, 2]
 posterior_conv_channels: [32, 64, 128]
 posterior_conv_strides: [2, 2, 2]
+# the aux entries the policy reads (null: all; driving aux = [speed, previous action (2), the one
+# before (2), crash flag]); D, Q and V read all of it. E.g. [0, 5]: no previous actions (a
+# departure from the authors, against the "copycat" failure: README, turn)
+policy_aux_index: null
 # fixed log-std per action [acceleration, steering]: log of the scripted experts' per-step
 # noise (0.06 acc, 0.08 steer; the authors used about -3.5 accel, -2.8 steer)
 log_std: [-2.8, -2.5]

@@ -1,7 +1,14 @@
 """Builders of the four networks: policy pi(a|s,c), critic D(s,a), posterior Q(c|s,a), V(s,c)."""
 
 from infogail_trl.modules.critic import make_critic
-from infogail_trl.modules.networks import LAYOUTS, AdditiveCodeBody, Body, StateBody, conv_trunk
+from infogail_trl.modules.networks import (
+    LAYOUTS,
+    AdditiveCodeBody,
+    AuxSubset,
+    Body,
+    StateBody,
+    conv_trunk,
+)
 from infogail_trl.modules.policy import GaussianPolicyNet, init_head_, make_policy
 from infogail_trl.modules.posterior import Posterior, make_posterior
 from infogail_trl.modules.value import make_value
@@ -9,6 +16,7 @@ from infogail_trl.modules.value import make_value
 __all__ = [
     "LAYOUTS",
     "AdditiveCodeBody",
+    "AuxSubset",
     "Body",
     "GaussianPolicyNet",
     "Posterior",

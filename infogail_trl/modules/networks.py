@@ -23,6 +23,7 @@ __all__ = [
     "ACTIVATIONS",
     "LAYOUTS",
     "AdditiveCodeBody",
+    "AuxSubset",
     "Body",
     "StateBody",
     "activation_class",
@@ -334,6 +335,47 @@ def body_class(layout: str) -> type[Body]:
         raise ValueError(f"unknown layout {layout!r}; expected one of {sorted(LAYOUTS)}") from None
 
 
+class AuxSubset(nn.Module):
+    """A body that reads only the entries ``index`` of its aux input (its second input).
+
+    ``f(state, aux, x) = body(state, aux[..., index], x)``; ``body`` is built for
+    ``len(index)`` aux entries. E.g. a driving policy that must not see its previous actions
+    (the "copycat" failure of imitation from observation histories) while D and Q still do.
+
+    Example:
+        >>> import torch
+        >>> from infogail_trl.modules.networks import AuxSubset, StateBody
+        >>> body = AuxSubset(StateBody(state_shape=(4,), extra_dims=(2, 3), out_dim=1),
+        ...                  index=[0, 5], aux_dim=6)
+        >>> body(torch.zeros(7, 4), torch.zeros(7, 6), torch.zeros(7, 3)).shape
+        torch.Size([7, 1])
+    """
+
+    def __init__(self, body: nn.Module, *, index: Sequence[int], aux_dim: int) -> None:
+        super().__init__()
+        index = [int(i) for i in index]
+        if not index or len(set(index)) != len(index) or not all(0 <= i < aux_dim for i in index):
+            raise ValueError(
+                f"AuxSubset: index must be distinct entries of the {aux_dim}-dim aux "
+                f"(0..{aux_dim - 1}), got {index}"
+            )
+        self.body = body
+        self.aux_dim = int(aux_dim)
+        self.register_buffer("index", torch.tensor(index, dtype=torch.long), persistent=False)
+
+    @property
+    def head(self) -> nn.Module:
+        """The wrapped body's output layer."""
+        return self.body.head
+
+    def forward(self, state: torch.Tensor, aux: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
+        if aux.shape[-1] != self.aux_dim:
+            raise ValueError(
+                f"AuxSubset: aux must end in dim {self.aux_dim}, got {tuple(aux.shape)}"
+            )
+        return self.body(state, aux.index_select(-1, self.index), *rest)
+
+
 def state_body(
     *,
     observation_dim: int | None,
@@ -345,14 +387,18 @@ def state_body(
     input_dim: int,
     out_dim: int,
     layout: str = "concat",
+    aux_index: Sequence[int] | None = None,
     **body_kwargs,
-) -> tuple[Body, list[NestedKey]]:
+) -> tuple[Body | AuxSubset, list[NestedKey]]:
     """The body of ``f(s, [aux], x)`` and its in_keys, shared by the four network builders.
 
     ``s`` is a vector (``observation_dim``) or an image / feature map (``observation_shape``);
     ``x`` is the code (policy, value) or the action (critic, posterior), the last input (the
-    one added in with ``layout="additive"``).
+    one added in with ``layout="additive"``). ``aux_index``: read only these aux entries
+    (:class:`AuxSubset`; ``None``: all).
     """
+    if aux_index is not None and not aux_dim:
+        raise ValueError(f"aux_index {list(aux_index)} given, but the inputs have no aux vector")
     if (observation_dim is None) == (observation_shape is None):
         raise ValueError("give exactly one of observation_dim (vector) or observation_shape")
     state_shape = (
@@ -360,11 +406,14 @@ def state_body(
         if observation_dim is not None
         else tuple(int(s) for s in observation_shape)
     )
+    read_dim = aux_dim if aux_index is None else len(aux_index)
     body = body_class(layout)(
         state_shape=state_shape,
-        extra_dims=([aux_dim] if aux_dim else []) + [input_dim],
+        extra_dims=([read_dim] if aux_dim else []) + [input_dim],
         out_dim=out_dim,
         **body_kwargs,
     )
+    if aux_index is not None:
+        body = AuxSubset(body, index=aux_index, aux_dim=aux_dim)
     in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [input_key]
     return body, in_keys

@@ -11,7 +11,7 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import IndependentNormal, TanhNormal
 
-from infogail_trl.modules.networks import Body, state_body
+from infogail_trl.modules.networks import AuxSubset, Body, state_body
 
 __all__ = ["GaussianPolicyNet", "init_head_", "make_policy"]
 
@@ -26,7 +26,12 @@ class GaussianPolicyNet(nn.Module):
     """
 
     def __init__(
-        self, body: Body, *, action_dim: int, log_std: float | Sequence[float], learn_std: bool
+        self,
+        body: Body | AuxSubset,
+        *,
+        action_dim: int,
+        log_std: float | Sequence[float],
+        learn_std: bool,
     ) -> None:
         super().__init__()
         self.body = body
@@ -47,7 +52,7 @@ class GaussianPolicyNet(nn.Module):
         return loc, self.log_std.exp().expand_as(loc)
 
 
-def init_head_(body: Body, *, std: float) -> Body:
+def init_head_(body: Body | AuxSubset, *, std: float) -> Body | AuxSubset:
     """Draws the output layer's weights of ``body`` from ``N(0, std^2)``, zeroes its biases.
 
     Example:
@@ -90,6 +95,7 @@ def make_policy(
     conv_strides: Sequence[int] = (1, 2),
     layout: str = "concat",
     head_init_std: float | None = None,
+    aux_index: Sequence[int] | None = None,
 ) -> ProbabilisticActor:
     """Build pi(a | s, c) as a torchrl ``ProbabilisticActor`` writing loc, scale, action, log-prob.
 
@@ -102,6 +108,8 @@ def make_policy(
     :class:`~infogail_trl.modules.networks.AdditiveCodeBody`). ``head_init_std``: draw the output
     layer's weights from ``N(0, head_init_std^2)`` with zero biases (the authors: ``1e-4``, so
     the first actions are the squashed zero); ``None`` keeps torch's default initialisation.
+    ``aux_index``: the aux entries the policy reads (``None``: all;
+    :class:`~infogail_trl.modules.networks.AuxSubset`).
 
     Example:
         >>> import torch
@@ -127,6 +135,7 @@ def make_policy(
         conv_channels=conv_channels,
         conv_strides=conv_strides,
         layout=layout,
+        aux_index=aux_index,
     )
     if head_init_std is not None:
         init_head_(body, std=head_init_std)

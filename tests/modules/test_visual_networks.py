@@ -16,6 +16,7 @@ from infogail_trl.cli.train import CONFIG_DIR
 from infogail_trl.experiment import build_networks
 from infogail_trl.modules import (
     AdditiveCodeBody,
+    AuxSubset,
     StateBody,
     conv_trunk,
     init_head_,
@@ -293,6 +294,37 @@ def test_layouts_on_vector_states_and_builder_options():
         AdditiveCodeBody(state_shape=(4,), extra_dims=(2,), out_dim=1, hidden=())
     body = init_head_(StateBody(state_shape=(4,), out_dim=3), std=1e-4)
     assert body.head.weight.abs().max() < 1e-3 and not body.head.bias.any()
+
+
+def test_policy_aux_index_hides_the_other_aux_entries_from_the_policy_only():
+    shape = (64, 7, 13)
+    cfg = _compose("model=visual", f"latent.dim={LAT}", "model.policy_aux_index=[0,5]")
+    nets = build_networks(cfg, task=_driving_task(shape))
+    body = nets.policy.module[0].module.body
+    assert isinstance(body, AuxSubset) and body.index.tolist() == [0, 5]
+    assert body.body.mlp[0].in_features == 256 * 2 * 5 + 2  # 2 aux entries, not 6
+    assert nets.value.module.mlp[0].in_features == 256 * 2 * 5 + AUX + LAT  # V: all of aux
+    td = _driving_td(5, shape)
+    assert body.head.weight.abs().max() < 1e-3  # head_init_std reaches through the wrapper
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        loc = nets.policy(td.clone())["loc"]
+        moved = td.clone()
+        moved["aux"][:, 1:5] += 3.0  # the previous actions: not read
+        torch.testing.assert_close(nets.policy(moved)["loc"], loc)
+        moved["aux"][:, 0] += 3.0  # the speed: read
+        assert not torch.allclose(nets.policy(moved)["loc"], loc)
+    # every other network reads the whole aux (state_dict keys unchanged for them)
+    assert all(not isinstance(m, AuxSubset) for m in nets.critic.modules())
+    with pytest.raises(
+        ValueError, match=r"distinct entries of the 6-dim aux \(0..5\), got \[0, 6\]"
+    ):
+        build_networks(
+            _compose("model=visual", "model.policy_aux_index=[0,6]"), task=_driving_task(shape)
+        )
+    with pytest.raises(ValueError, match=r"aux_index \[0\] given, but the inputs have no aux"):
+        make_policy(observation_dim=4, action_dim=ACT, latent_dim=LAT, aux_index=[0])
+    with pytest.raises(ValueError, match=r"aux must end in dim 6, got \(5, 4\)"):
+        body(td["features"], torch.zeros(5, 4), td["latent"])
 
 
 @pytest.mark.parametrize(

@@ -4,8 +4,9 @@ For each code of a trained turn run (its ``eval_trajectories.pt``, written by th
 with ``--demos``, for each mode of the expert demonstrations: how many episodes the task's
 classifier assigns to each lane (``turn_lane``: >= 90 % of the steps from the curve on), how
 many keep >= 90 % of their steps in one lane in the arc alone (x >= curve start, y > -radius) and
-in the exit straight alone (y <= -radius), and the lane changes from the curve on. Crashed
-episodes are counted like the others.
+in the exit straight alone (y <= -radius), the lane changes from the curve on, the sd of the
+lateral offset in its lane over the arc steps, and the mean speed at steps 0, 40 and 80 (of the
+episodes still running). Crashed episodes are counted like the others.
 
     .venv/bin/python bench/turn_lanes.py --runs docs/results/cpu/runs/turn_infogail/seed1 \\
         --demos data/demos/turn_e40_h100_s0.mcap
@@ -23,7 +24,10 @@ from infogail_trl.data import iter_episodes
 from infogail_trl.envs.driving import EGO_FIELDS, TurnEnv
 from infogail_trl.experts.driving import turn_lane
 
-_X, _Y, _LANE = (EGO_FIELDS.index(k) for k in ("x", "y", "lane"))
+_X, _Y, _LANE, _LATERAL, _SPEED = (
+    EGO_FIELDS.index(k) for k in ("x", "y", "lane", "lateral", "speed")
+)
+SPEED_STEPS = (0, 40, 80)
 _CONFIG = TurnEnv.default_config()
 CURVE_X, RADIUS = float(_CONFIG["straight"]), float(_CONFIG["radius"])
 
@@ -31,13 +35,18 @@ CURVE_X, RADIUS = float(_CONFIG["straight"]), float(_CONFIG["radius"])
 def lane_summary(episodes: Iterable[np.ndarray]) -> dict[str, object]:
     """Counts over ``episodes`` (each ``[T, len(EGO_FIELDS)]``), as the module docstring says."""
     verdict, arc, exit_, changes = {0: 0, 1: 0, -1: 0}, {0: 0, 1: 0}, {0: 0, 1: 0}, []
+    arc_lateral, speeds = [], {t: [] for t in SPEED_STEPS}
     for ego in episodes:
+        for t in SPEED_STEPS:
+            if t < len(ego):
+                speeds[t].append(float(ego[t, _SPEED]))
         verdict[turn_lane(ego, curve_x=CURVE_X)] += 1
         x, y, lane = ego[:, _X], ego[:, _Y], ego[:, _LANE]
         for counts, part in ((arc, (x >= CURVE_X) & (y > -RADIUS)), (exit_, y <= -RADIUS)):
             held = turn_lane(ego[part], curve_x=-np.inf, min_steps=1)  # >= 90 % in one lane
             if held >= 0:
                 counts[held] += 1
+        arc_lateral.append(ego[(x >= CURVE_X) & (y > -RADIUS), _LATERAL])
         after = lane[x >= CURVE_X]
         changes.append(int((np.diff(after) != 0).sum()) if len(after) > 1 else 0)
     return {
@@ -46,6 +55,10 @@ def lane_summary(episodes: Iterable[np.ndarray]) -> dict[str, object]:
         "arc held (inner, outer)": (arc[0], arc[1]),
         "exit held (inner, outer)": (exit_[0], exit_[1]),
         "lane changes from the curve on (mean)": round(float(np.mean(changes)), 2),
+        "arc lateral offset sd [m]": round(float(np.concatenate(arc_lateral).std()), 2),
+        "speed at steps 0, 40, 80 [m/s]": tuple(
+            round(float(np.mean(v)), 1) if v else None for v in speeds.values()
+        ),
     }
 
 

@@ -257,6 +257,10 @@ def test_resume_refuses_a_changed_config_naming_the_fields(runs, tmp_path):
 def test_config_differences_and_missing_checkpoint(tmp_path):
     diff = config_differences({"a": {"b": 1}, "c": 2}, {"a": {"b": 1}, "d": 3})
     assert diff == {"c": (2, "<missing>"), "d": ("<missing>", 3)}
+    # an option added later with a null default matches its absence, not another value
+    assert config_differences({"m": {"x": 1}}, {"m": {"x": 1, "new": None}}) == {}
+    assert config_differences({"m": {"x": 1, "new": None}}, {"m": {"x": 1}}) == {}
+    assert config_differences({"m": {"new": None}}, {"m": {"new": [0]}}) == {"m.new": (None, [0])}
     cmd = _train_cmd("experiment=circles", f"resume={tmp_path / 'nope' / 'checkpoint.pt'}")
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode != 0 and "no checkpoint" in done.stderr

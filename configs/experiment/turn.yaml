@@ -1,9 +1,12 @@
 # @package _global_
 # Visual InfoGAIL on turn (paper, section 4.3, Table 1, Figure 3) with the authors' recipe:
 # BC initialisation, WGAN critic with weight clipping (RMSprop 5e-5, +-0.01), a generated-sample
-# replay buffer, TRPO, the reward r = 1.2 + 0.2 * (-D) + log Q (their "stay alive" constant; our D
-# is high on generated pairs, hence -D), posterior Adam 1e-4 x 50 steps. The policy and V read
-# the frozen trunk's `features` (env.features: the CPU profile), D and Q the 50x50 frame.
+# replay buffer, TRPO, the reward r = 1.2 + 1.0 * (-D) + log Q (their "stay alive" constant 1.2;
+# our D is high on generated pairs, hence -D), posterior Adam 1e-4 x 50 steps. One departure:
+# D's weight 1.0, not the authors' 0.2 (README, turn: with 0.2 log Q outweighed D and the codes
+# split by speed; Q held-out 0.733 -> 0.820 on 3 seeds; docs/results/cpu_turn_d02 keeps 0.2).
+# The policy and V read the frozen trunk's `features` (env.features: the CPU profile), D and Q
+# the 50x50 frame.
 # Departures from the authors' (measured, see README) are stated where made.
 defaults:
   - override /env: turn
@@ -30,7 +33,7 @@ trainer:
   critic_lr: 5.0e-5
   critic_clip: 0.01
   critic_reward: wgan
-  critic_reward_scale: 0.2
+  critic_reward_scale: 1.0
   critic_reward_offset: 1.2
   termination: survival_offset
   # 120 - 20 i critic steps for i <= 5, then 20

@@ -84,7 +84,9 @@ def config_differences(
 ) -> dict[str, tuple[Any, Any]]:
     """``{dotted.field: (old, new)}`` for every leaf that differs, fields under ``ignore`` aside.
 
-    A field missing on one side shows as ``"<missing>"``.
+    A field missing on one side shows as ``"<missing>"``; missing on one side and null on the
+    other is no difference (an option added later with a null default reads as unset, as its
+    absence does: a run folder written before it existed still matches).
 
     Example:
         >>> config_differences({"seed": 0, "trainer": {"iterations": 3, "critic_lr": 1e-3}},
@@ -93,10 +95,13 @@ def config_differences(
     """
     a, b = _flatten(old), _flatten(new)
     missing = "<missing>"
+    pairs = {key: (a.get(key, missing), b.get(key, missing)) for key in sorted(set(a) | set(b))}
     return {
-        key: (a.get(key, missing), b.get(key, missing))
-        for key in sorted(set(a) | set(b))
-        if not _covered(key, ignore) and a.get(key, missing) != b.get(key, missing)
+        key: (x, y)
+        for key, (x, y) in pairs.items()
+        if not _covered(key, ignore)
+        and x != y
+        and not (x in (missing, None) and y in (missing, None))
     }
 
 

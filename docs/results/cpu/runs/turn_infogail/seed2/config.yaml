@@ -44,7 +44,7 @@ trainer:
   posterior_batch_size: 256
   lambda_info: 1.0
   critic_reward: wgan
-  critic_reward_scale: 0.2
+  critic_reward_scale: 1.0
   critic_reward_offset: 1.2
   termination: survival_offset
   normalize_critic_reward: false
@@ -108,6 +108,7 @@ model:
   - 2
   - 2
   - 2
+  policy_aux_index: null
   log_std:
   - -2.8
   - -2.5
@@ -117,7 +118,7 @@ model:
 name: turn_infogail
 seed: 2
 device: auto
-resume: docs/results/cpu/runs/turn_infogail/seed2/checkpoint.pt
+resume: docs/results/cpu_turn_d1/runs/turn_infogail/seed2/checkpoint.pt
 resume_allow_config_change: false
 threads: 1
 data_root: /work/main

@@ -42,11 +42,12 @@ def lane_summary(episodes: Iterable[np.ndarray]) -> dict[str, object]:
                 speeds[t].append(float(ego[t, _SPEED]))
         verdict[turn_lane(ego, curve_x=CURVE_X)] += 1
         x, y, lane = ego[:, _X], ego[:, _Y], ego[:, _LANE]
-        for counts, part in ((arc, (x >= CURVE_X) & (y > -RADIUS)), (exit_, y <= -RADIUS)):
+        in_arc = (x >= CURVE_X) & (y > -RADIUS)
+        for counts, part in ((arc, in_arc), (exit_, y <= -RADIUS)):
             held = turn_lane(ego[part], curve_x=-np.inf, min_steps=1)  # >= 90 % in one lane
             if held >= 0:
                 counts[held] += 1
-        arc_lateral.append(ego[(x >= CURVE_X) & (y > -RADIUS), _LATERAL])
+        arc_lateral.append(ego[in_arc, _LATERAL])
         after = lane[x >= CURVE_X]
         changes.append(int((np.diff(after) != 0).sum()) if len(after) > 1 else 0)
     return {

@@ -32,15 +32,20 @@ _CONFIG = TurnEnv.default_config()
 CURVE_X, RADIUS = float(_CONFIG["straight"]), float(_CONFIG["radius"])
 
 
-def lane_summary(episodes: Iterable[np.ndarray]) -> dict[str, object]:
-    """Counts over ``episodes`` (each ``[T, len(EGO_FIELDS)]``), as the module docstring says."""
+def lane_summary(
+    episodes: Iterable[np.ndarray], crashed: Iterable[bool] | None = None
+) -> dict[str, object]:
+    """Counts over ``episodes`` (each ``[T, len(EGO_FIELDS)]``), as the module docstring says;
+    a ``crashed`` episode is classified as no lane (as the metrics do)."""
     verdict, arc, exit_, changes = {0: 0, 1: 0, -1: 0}, {0: 0, 1: 0}, {0: 0, 1: 0}, []
     arc_lateral, speeds = [], {t: [] for t in SPEED_STEPS}
-    for ego in episodes:
+    episodes = list(episodes)
+    crashed = [False] * len(episodes) if crashed is None else list(crashed)
+    for ego, crash in zip(episodes, crashed, strict=True):
         for t in SPEED_STEPS:
             if t < len(ego):
                 speeds[t].append(float(ego[t, _SPEED]))
-        verdict[turn_lane(ego, curve_x=CURVE_X)] += 1
+        verdict[-1 if crash else turn_lane(ego, curve_x=CURVE_X)] += 1
         x, y, lane = ego[:, _X], ego[:, _Y], ego[:, _LANE]
         in_arc = (x >= CURVE_X) & (y > -RADIUS)
         for counts, part in ((arc, in_arc), (exit_, y <= -RADIUS)):
@@ -71,9 +76,12 @@ def main() -> None:
     for run in args.runs:
         t = torch.load(f"{run}/eval_trajectories.pt", weights_only=False)
         ego, codes, length = t["ego"].numpy(), t["code_index"].numpy(), t["length"].numpy()
+        # `length`: the rows of the first episode (DrivingTask.trajectories)
+        crashed = t["crashed"].numpy()
         for code in np.unique(codes):
-            rows = [ego[e, : int(length[e]) + 1] for e in np.flatnonzero(codes == code)]
-            print(f"{run} code {code}: {lane_summary(rows)}")
+            picked = np.flatnonzero(codes == code)
+            rows = [ego[e, : int(length[e])] for e in picked]
+            print(f"{run} code {code}: {lane_summary(rows, crashed[picked])}")
     if args.demos:
         by_mode: dict[int, list[np.ndarray]] = {}
         for episode in iter_episodes(args.demos, keys=["ego", "mode"]):

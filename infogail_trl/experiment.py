@@ -23,7 +23,13 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.modules import ProbabilisticActor
 
 from infogail_trl.evaluation.rollouts import find_latent
-from infogail_trl.modules import make_critic, make_policy, make_posterior, make_value
+from infogail_trl.modules import (
+    fit_critic_inputs,
+    make_critic,
+    make_policy,
+    make_posterior,
+    make_value,
+)
 from infogail_trl.modules.posterior import Posterior
 from infogail_trl.tasks.base import EnvFactory, Task, load_task, make_latent
 from infogail_trl.trainer import InfoGAILTrainer, TrainerConfig, resolve_device
@@ -204,6 +210,7 @@ MODEL_KEYS = (
     "bounded",
     "head_init_std",
     "policy_aux_index",
+    "critic_standardize_vectors",
 )
 
 
@@ -288,6 +295,7 @@ def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
             action_dim=action_dim,
             hidden=tuple(m.get("critic_hidden", hidden)),
             activation=str(m.get("critic_activation", act)),
+            standardize_vectors=bool(m.get("critic_standardize_vectors") or False),
             **_conv_options(m, "critic_"),
         ),
         posterior=make_posterior(
@@ -388,6 +396,7 @@ def build_trainer(
         expert, split_heldout = task.split_demos(load_expert_demos(cfg, task=task))
         heldout = split_heldout if heldout is None else heldout
     heldout = expert if heldout is None else heldout
+    fit_critic_inputs(nets.critic, expert)
     evaluate_fn = make_evaluate_fn(cfg, expert=heldout) if evaluate else None
     collector = build_collector(
         cfg, create_env_fn=create_env_fn, policy=nets.policy, config=config, device=device

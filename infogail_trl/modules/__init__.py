@@ -1,11 +1,12 @@
 """Builders of the four networks: policy pi(a|s,c), critic D(s,a), posterior Q(c|s,a), V(s,c)."""
 
-from infogail_trl.modules.critic import make_critic
+from infogail_trl.modules.critic import fit_critic_inputs, make_critic
 from infogail_trl.modules.networks import (
     LAYOUTS,
     AdditiveCodeBody,
     AuxSubset,
     Body,
+    StandardizedVectors,
     StateBody,
     conv_trunk,
 )
@@ -20,8 +21,10 @@ __all__ = [
     "Body",
     "GaussianPolicyNet",
     "Posterior",
+    "StandardizedVectors",
     "StateBody",
     "conv_trunk",
+    "fit_critic_inputs",
     "init_head_",
     "make_critic",
     "make_policy",

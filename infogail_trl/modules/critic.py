@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 
-from infogail_trl.modules.networks import state_body
+from infogail_trl.modules.networks import StandardizedVectors, state_body
 
-__all__ = ["make_critic"]
+__all__ = ["fit_critic_inputs", "make_critic"]
 
 
 def make_critic(
@@ -26,8 +27,13 @@ def make_critic(
     activation: str = "tanh",
     conv_channels: Sequence[int] = (32, 64, 128),
     conv_strides: Sequence[int] = (2, 2, 2),
+    standardize_vectors: bool = False,
 ) -> TensorDictModule:
     """Build D(s, a) writing ``critic_score`` (``[..., 1]``); high means "looks generated".
+
+    ``standardize_vectors``: D standardizes its aux and action inputs
+    (:class:`~infogail_trl.modules.networks.StandardizedVectors`), with the statistics that
+    :func:`fit_critic_inputs` sets from the expert's pairs.
 
     Example:
         >>> import torch
@@ -51,5 +57,36 @@ def make_critic(
         activation=activation,
         conv_channels=conv_channels,
         conv_strides=conv_strides,
+        standardize_vectors=standardize_vectors,
     )
     return TensorDictModule(body, in_keys=in_keys, out_keys=[out_key])
+
+
+def fit_critic_inputs(critic: TensorDictModule, expert: TensorDictBase) -> bool:
+    """Fit a standardizing critic's statistics to ``expert``'s vector inputs (aux, action).
+
+    Returns whether there was anything to fit (``False`` for a critic built without
+    ``standardize_vectors``; it is left unchanged).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> d = make_critic(observation_dim=3, action_dim=2, standardize_vectors=True)
+        >>> fit_critic_inputs(d, TensorDict(observation=torch.zeros(50, 3),
+        ...                                 action=torch.randn(50, 2) * 3 + 1, batch_size=[50]))
+        True
+        >>> d.module.loc.shape
+        torch.Size([2])
+    """
+    body = critic.module
+    if not isinstance(body, StandardizedVectors):
+        return False
+    keys = critic.in_keys[1:]
+    missing = [k for k in keys if k not in expert.keys(include_nested=True)]
+    if missing:
+        raise KeyError(
+            f"fit_critic_inputs: the expert data lacks the critic's inputs {missing} "
+            f"(has {sorted(map(str, expert.keys()))})"
+        )
+    body.fit(*(expert.get(k) for k in keys))
+    return True

@@ -25,6 +25,7 @@ __all__ = [
     "AdditiveCodeBody",
     "AuxSubset",
     "Body",
+    "StandardizedVectors",
     "StateBody",
     "activation_class",
     "body_class",
@@ -376,6 +377,74 @@ class AuxSubset(nn.Module):
         return self.body(state, aux.index_select(-1, self.index), *rest)
 
 
+class StandardizedVectors(nn.Module):
+    """A body whose vector inputs are standardized: ``body(state, (v_i - loc_i) / scale_i, ...)``.
+
+    ``loc`` and ``scale`` are buffers (saved with the weights, untouched by optimizers and by
+    the WGAN critic's weight clipping), identity until :meth:`fit` sets them to the per-entry
+    mean and sd of reference data (e.g. the expert's aux and actions). Under weight clipping a
+    narrow input (speed / 30 has an sd of 0.027 over the turn demonstrations) moves D's
+    score by almost nothing; standardized, it counts as much as any other entry. An entry
+    constant in the data keeps scale 1.
+
+    Example:
+        >>> import torch
+        >>> from infogail_trl.modules.networks import StandardizedVectors, StateBody
+        >>> body = StandardizedVectors(StateBody(state_shape=(4,), extra_dims=(2, 3), out_dim=1),
+        ...                            dims=(2, 3))
+        >>> body.fit(torch.randn(100, 2) * 5, torch.randn(100, 3))
+        >>> body(torch.zeros(7, 4), torch.zeros(7, 2), torch.zeros(7, 3)).shape
+        torch.Size([7, 1])
+    """
+
+    def __init__(self, body: nn.Module, *, dims: Sequence[int]) -> None:
+        super().__init__()
+        self.body = body
+        self.dims = tuple(int(d) for d in dims)
+        if not self.dims or min(self.dims) < 1:
+            raise ValueError(f"StandardizedVectors: dims must be positive sizes, got {dims}")
+        self.register_buffer("loc", torch.zeros(sum(self.dims)))
+        self.register_buffer("scale", torch.ones(sum(self.dims)))
+
+    @property
+    def head(self) -> nn.Module:
+        """The wrapped body's output layer."""
+        return self.body.head
+
+    def _check(self, vectors: Sequence[torch.Tensor]) -> None:
+        got = tuple(int(v.shape[-1]) for v in vectors)
+        if got != self.dims:
+            raise ValueError(
+                f"StandardizedVectors: expected vectors ending in dims {self.dims}, got "
+                f"{[tuple(v.shape) for v in vectors]}"
+            )
+
+    @torch.no_grad()
+    def fit(self, *vectors: torch.Tensor) -> None:
+        """Set ``loc``/``scale`` to the mean and sd of each entry over all leading dims."""
+        self._check(vectors)
+        flat = torch.cat([v.reshape(-1, v.shape[-1]).to(self.loc) for v in vectors], dim=-1)
+        if flat.shape[0] < 2 or not torch.isfinite(flat).all():
+            raise ValueError(
+                f"StandardizedVectors.fit: need >= 2 finite rows, got {flat.shape[0]} rows"
+                + ("" if torch.isfinite(flat).all() else " with non-finite values")
+            )
+        std = flat.std(dim=0)
+        self.loc.copy_(flat.mean(dim=0))
+        self.scale.copy_(torch.where(std > 0, std.clamp_min(1e-3), torch.ones_like(std)))
+
+    def forward(self, state: torch.Tensor, *vectors: torch.Tensor) -> torch.Tensor:
+        self._check(vectors)
+        locs, scales = self.loc.split(self.dims), self.scale.split(self.dims)
+        return self.body(
+            state,
+            *(
+                (v - m.to(v.dtype)) / s.to(v.dtype)
+                for v, m, s in zip(vectors, locs, scales, strict=True)
+            ),
+        )
+
+
 def state_body(
     *,
     observation_dim: int | None,
@@ -388,14 +457,16 @@ def state_body(
     out_dim: int,
     layout: str = "concat",
     aux_index: Sequence[int] | None = None,
+    standardize_vectors: bool = False,
     **body_kwargs,
-) -> tuple[Body | AuxSubset, list[NestedKey]]:
+) -> tuple[Body | AuxSubset | StandardizedVectors, list[NestedKey]]:
     """The body of ``f(s, [aux], x)`` and its in_keys, shared by the four network builders.
 
     ``s`` is a vector (``observation_dim``) or an image / feature map (``observation_shape``);
     ``x`` is the code (policy, value) or the action (critic, posterior), the last input (the
     one added in with ``layout="additive"``). ``aux_index``: read only these aux entries
-    (:class:`AuxSubset`; ``None``: all).
+    (:class:`AuxSubset`; ``None``: all). ``standardize_vectors``: aux and ``x`` standardized
+    (:class:`StandardizedVectors`, identity until fitted).
     """
     if aux_index is not None and not aux_dim:
         raise ValueError(f"aux_index {list(aux_index)} given, but the inputs have no aux vector")
@@ -415,5 +486,7 @@ def state_body(
     )
     if aux_index is not None:
         body = AuxSubset(body, index=aux_index, aux_dim=aux_dim)
+    if standardize_vectors:
+        body = StandardizedVectors(body, dims=([aux_dim] if aux_dim else []) + [input_dim])
     in_keys = [observation_key] + ([aux_key] if aux_dim else []) + [input_key]
     return body, in_keys

@@ -17,8 +17,10 @@ from infogail_trl.experiment import build_networks
 from infogail_trl.modules import (
     AdditiveCodeBody,
     AuxSubset,
+    StandardizedVectors,
     StateBody,
     conv_trunk,
+    fit_critic_inputs,
     init_head_,
     make_policy,
     make_value,
@@ -325,6 +327,63 @@ def test_policy_aux_index_hides_the_other_aux_entries_from_the_policy_only():
         make_policy(observation_dim=4, action_dim=ACT, latent_dim=LAT, aux_index=[0])
     with pytest.raises(ValueError, match=r"aux must end in dim 6, got \(5, 4\)"):
         body(td["features"], torch.zeros(5, 4), td["latent"])
+
+
+def test_standardized_vectors_fit_the_reference_statistics_and_feed_the_body_z_scores():
+    torch.manual_seed(0)
+    inner = StateBody(state_shape=(4,), extra_dims=(3, 2), out_dim=1)
+    body = StandardizedVectors(inner, dims=(3, 2))
+    aux = torch.randn(500, 3) * torch.tensor([0.03, 2.0, 0.0]) + torch.tensor([0.4, -1.0, 0.0])
+    action = torch.randn(500, 2) * 0.1
+    state, a, b = torch.randn(9, 4), torch.randn(9, 3), torch.randn(9, 2)
+    torch.testing.assert_close(body(state, a, b), inner(state, a, b))  # identity until fitted
+    body.fit(aux, action)
+    torch.testing.assert_close(body.loc, torch.cat([aux.mean(0), action.mean(0)]))
+    std = torch.cat([aux.std(0), action.std(0)])
+    assert body.scale[2] == 1.0  # a constant entry (the crash flag in demos) keeps scale 1
+    torch.testing.assert_close(body.scale[[0, 1, 3, 4]], std[[0, 1, 3, 4]])
+    z_a = (a - body.loc[:3]) / body.scale[:3]
+    z_b = (b - body.loc[3:]) / body.scale[3:]
+    torch.testing.assert_close(body(state, a, b), inner(state, z_a, z_b))
+    # buffers: saved with the weights, not parameters (untouched by optimisers and clipping)
+    assert {"loc", "scale"} <= set(body.state_dict()) and _count(body) == _count(inner)
+    copy = StandardizedVectors(
+        StateBody(state_shape=(4,), extra_dims=(3, 2), out_dim=1), dims=(3, 2)
+    )
+    copy.load_state_dict(body.state_dict())
+    torch.testing.assert_close(copy(state, a, b), body(state, a, b))
+    with pytest.raises(ValueError, match=r"expected vectors ending in dims \(3, 2\), got"):
+        body(state, a, torch.zeros(9, 3))
+    with pytest.raises(ValueError, match=r"need >= 2 finite rows, got 1 rows"):
+        body.fit(aux[:1], action[:1])
+    with pytest.raises(ValueError, match="non-finite"):
+        body.fit(torch.full((5, 3), float("nan")), action[:5])
+
+
+def test_standardizing_critic_sees_a_speed_error_that_the_clipped_raw_critic_misses():
+    """With WGAN's weights clipped to +-0.01, a 1-sd speed change (0.027 in aux, the turn demos'
+    sd) moves the raw D by far less than the standardized D."""
+    shape = (64, 7, 13)
+    changes = {}
+    for flag in ("null", "true"):
+        torch.manual_seed(0)
+        cfg = _compose(
+            "model=visual", f"latent.dim={LAT}", f"model.critic_standardize_vectors={flag}"
+        )
+        critic = build_networks(cfg, task=_driving_task(shape)).critic
+        expert = _driving_td(400, shape)
+        expert["aux"] = torch.randn(400, AUX) * 0.027 + 0.4
+        assert fit_critic_inputs(critic, expert) is (flag == "true")
+        with torch.no_grad():
+            for p in critic.parameters():
+                p.uniform_(-0.01, 0.01)
+            base = critic(expert[:100].clone())["critic_score"]
+            moved = expert[:100].clone()
+            moved["aux"][:, 0] += 0.027
+            changes[flag] = (critic(moved)["critic_score"] - base).abs().mean().item()
+    assert changes["true"] > 10 * changes["null"], changes
+    with pytest.raises(KeyError, match=r"lacks the critic's inputs \['aux'\]"):
+        fit_critic_inputs(critic, expert.exclude("aux"))
 
 
 @pytest.mark.parametrize(

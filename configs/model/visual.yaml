@@ -28,7 +28,8 @@ posterior_conv_strides: [2, 2, 2]
 policy_aux_index: null
 # D standardizes its vector inputs (aux, action) by the expert's per-entry mean and sd (set
 # before training; saved with D's weights). Under the WGAN weight clipping D is otherwise blind
-# to the speed and the action (README, turn). null (or false): the authors' raw inputs
+# to the speed and the action (README, turn: measured there, it did not help, not adopted).
+# null (or false): the authors' raw inputs
 critic_standardize_vectors: null
 # fixed log-std per action [acceleration, steering]: log of the scripted experts' per-step
 # noise (0.06 acc, 0.08 steer; the authors used about -3.5 accel, -2.8 steer)

@@ -384,8 +384,8 @@ class StandardizedVectors(nn.Module):
     the WGAN critic's weight clipping), identity until :meth:`fit` sets them to the per-entry
     mean and sd of reference data (e.g. the expert's aux and actions). Under weight clipping a
     narrow input (speed / 30 has an sd of 0.027 over the turn demonstrations) moves D's
-    score by almost nothing; standardized, it counts as much as any other entry. An entry
-    constant in the data keeps scale 1.
+    score by almost nothing; standardized, a 1-sd change is as large an input as any other
+    entry's. An entry constant in the data keeps scale 1.
 
     Example:
         >>> import torch

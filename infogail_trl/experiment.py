@@ -295,7 +295,7 @@ def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
             action_dim=action_dim,
             hidden=tuple(m.get("critic_hidden", hidden)),
             activation=str(m.get("critic_activation", act)),
-            standardize_vectors=bool(m.get("critic_standardize_vectors") or False),
+            standardize_vectors=bool(m.get("critic_standardize_vectors")),
             **_conv_options(m, "critic_"),
         ),
         posterior=make_posterior(

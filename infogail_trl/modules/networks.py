@@ -385,7 +385,9 @@ class StandardizedVectors(nn.Module):
     mean and sd of reference data (e.g. the expert's aux and actions). Under weight clipping a
     narrow input (speed / 30 has an sd of 0.027 over the turn demonstrations) moves D's
     score by almost nothing; standardized, a 1-sd change is as large an input as any other
-    entry's. An entry constant in the data keeps scale 1.
+    entry's. An entry constant in the data keeps scale 1. (torchrl's ``ObservationNorm``
+    rewrites a tensordict entry for every reader, with one loc/scale for all its keys; this
+    one is private to the body it wraps, one statistic per entry of each vector.)
 
     Example:
         >>> import torch
@@ -424,10 +426,11 @@ class StandardizedVectors(nn.Module):
         """Set ``loc``/``scale`` to the mean and sd of each entry over all leading dims."""
         self._check(vectors)
         flat = torch.cat([v.reshape(-1, v.shape[-1]).to(self.loc) for v in vectors], dim=-1)
-        if flat.shape[0] < 2 or not torch.isfinite(flat).all():
+        finite = bool(torch.isfinite(flat).all())
+        if flat.shape[0] < 2 or not finite:
             raise ValueError(
                 f"StandardizedVectors.fit: need >= 2 finite rows, got {flat.shape[0]} rows"
-                + ("" if torch.isfinite(flat).all() else " with non-finite values")
+                + ("" if finite else " with non-finite values")
             )
         std = flat.std(dim=0)
         self.loc.copy_(flat.mean(dim=0))

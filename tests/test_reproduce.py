@@ -200,6 +200,9 @@ def test_traffic_trains_every_row_of_table2_on_heldout_scenarios(reproduced_traf
         run = out / "runs" / f"traffic_{row}" / "seed0"
         metrics = json.loads((run / "metrics.json").read_text())
         assert metrics["iterations"] == (0 if row == "bc" else 2) and metrics["num_codes"] == 1
+        # one code, nothing to select: no posterior accuracy, modes or consistency to report
+        assert metrics["posterior_accuracy"] is None and metrics["code_consistency"] is None
+        assert metrics["modes_reproduced"] is None
         # evaluated on held-out scenarios: 2 episodes, env seeds 1000000 + i
         assert metrics["eval_seed"] == 1_000_000 and len(metrics["distances"]) == 2
         assert metrics["mean_distance"] == pytest.approx(np.mean(metrics["distances"]), abs=0.01)

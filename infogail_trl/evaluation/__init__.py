@@ -61,7 +61,7 @@ from infogail_trl.evaluation.driving import (
     strip_frames,
     training_progress_figure,
 )
-from infogail_trl.evaluation.evaluate import ModeMetrics, evaluate_codes
+from infogail_trl.evaluation.evaluate import CODE_SELECTION_METRICS, ModeMetrics, evaluate_codes
 from infogail_trl.evaluation.feedback import action_input_correlation, input_response, mean_action
 from infogail_trl.evaluation.figures import (
     compare_figure,
@@ -96,6 +96,7 @@ from infogail_trl.evaluation.report import REQUIRED_METRICS, write_report
 from infogail_trl.evaluation.rollouts import find_latent, rollout_codes
 
 __all__ = [
+    "CODE_SELECTION_METRICS",
     "DEGENERATE_RADIUS",
     "METHODS",
     "PAPER_TABLE1_PASS",

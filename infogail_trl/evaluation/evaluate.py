@@ -17,7 +17,17 @@ from infogail_trl.evaluation.matching import CodePredictor, posterior_accuracy
 from infogail_trl.evaluation.rollouts import rollout_codes
 from infogail_trl.transforms.latent_code import LatentCode
 
-__all__ = ["ModeMetrics", "evaluate_codes"]
+__all__ = ["CODE_SELECTION_METRICS", "ModeMetrics", "evaluate_codes"]
+
+#: The scores of how codes select modes. With a single code there is no choice to score (its
+#: posterior accuracy would be 1 and its "consistency" the share of rollouts that follow the one
+#: mode, e.g. do not crash): :func:`evaluate_codes` sets them to None.
+CODE_SELECTION_METRICS = (
+    "posterior_accuracy",
+    "posterior_code_to_mode",
+    "modes_reproduced",
+    "code_consistency",
+)
 
 #: ``mode_metrics(rollout [n_traj, T], code_index [n_traj], num_codes) -> dict``: a task's
 #: per-code scores of the rollouts; must hold ``modes_reproduced`` and ``code_consistency``.
@@ -43,10 +53,12 @@ def evaluate_codes(
 
     Keys: ``posterior_accuracy`` (None without a posterior, e.g. BC), ``posterior_code_to_mode``,
     what ``mode_metrics`` returns, and the settings (``num_codes``, ``episodes_per_code``,
-    ``steps``, ``seed``, ``deterministic``). Codes: the one-hot of each value for a discrete
-    latent; for a continuous latent pass ``codes`` ``[num_codes, dim]``. ``return_rollout=True``
-    adds ``"rollout"``, the :func:`~infogail_trl.evaluation.rollout_codes` tensordict (not
-    JSON-serialisable; pop it before writing the metrics).
+    ``steps``, ``seed``, ``deterministic``). With one code, :data:`CODE_SELECTION_METRICS` are
+    None (nothing to select: traffic's runs without a latent code). Codes: the one-hot of each
+    value for a discrete latent; for a continuous latent pass ``codes`` ``[num_codes, dim]``.
+    ``return_rollout=True`` adds ``"rollout"``, the
+    :func:`~infogail_trl.evaluation.rollout_codes` tensordict (not JSON-serialisable; pop it
+    before writing the metrics).
 
     Example:
         >>> import torch
@@ -88,8 +100,9 @@ def evaluate_codes(
         deterministic=deterministic,
     )
     code_index = td.get("code_index")[:, 0]
+    single = codes.shape[0] < 2
     metrics: dict[str, Any] = {"posterior_accuracy": None, "posterior_code_to_mode": None}
-    if posterior is not None:
+    if posterior is not None and not single:
         acc, mapping = posterior_accuracy(
             posterior, expert, num_codes=latent.dim if latent.discrete else None
         )
@@ -100,6 +113,8 @@ def evaluate_codes(
     if missing:
         raise KeyError(f"evaluate_codes: mode_metrics returned no {missing} (keys: {list(scores)})")
     metrics.update(scores)
+    if single:
+        metrics.update(dict.fromkeys(CODE_SELECTION_METRICS))
     metrics.update(
         num_codes=int(codes.shape[0]),
         episodes_per_code=int(episodes_per_code),

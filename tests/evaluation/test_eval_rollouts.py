@@ -8,6 +8,7 @@ from torchrl.envs import TransformedEnv
 
 from infogail_trl.envs import CirclesEnv
 from infogail_trl.evaluation import (
+    CODE_SELECTION_METRICS,
     evaluate_codes,
     find_latent,
     posterior_accuracy,
@@ -119,3 +120,23 @@ def test_evaluate_codes_is_task_blind(demos):
         evaluate_codes(
             posterior=None, mode_metrics=lambda td, c, k: {"modes_reproduced": 0}, **kwargs
         )
+
+
+def test_evaluate_codes_one_code_scores_no_selection(demos):
+    # One code (traffic's runs without a latent code): a posterior "recognises" it on every pair
+    # and every rollout "follows" the one mode, so the code-selection scores are None, not 1.0.
+    calls.clear()
+    latent = LatentCode(1)
+    factory = lambda n: TransformedEnv(CirclesEnv(batch_size=n, horizon=8), LatentCode(1))  # noqa: E731
+    m = evaluate_codes(
+        policy=make_policy(observation_dim=10, action_dim=2, latent_dim=1),
+        posterior=make_posterior(observation_dim=10, action_dim=2, latent_dim=1),
+        env_factory=factory,
+        latent=latent,
+        expert=demos,
+        mode_metrics=lambda td, c, k: {"modes_reproduced": 1, "code_consistency": 1.0, "x": 2},
+        episodes_per_code=2,
+        steps=8,
+    )
+    assert {k: m[k] for k in CODE_SELECTION_METRICS} == dict.fromkeys(CODE_SELECTION_METRICS)
+    assert m["x"] == 2 and m["num_codes"] == 1

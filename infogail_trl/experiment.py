@@ -210,6 +210,8 @@ MODEL_KEYS = (
     "bounded",
     "head_init_std",
     "policy_aux_index",
+    "posterior_aux_index",
+    "posterior_action_index",
     "critic_standardize_vectors",
 )
 
@@ -305,6 +307,8 @@ def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
             discrete=discrete,
             hidden=tuple(m.get("posterior_hidden", hidden)),
             activation=str(m.get("posterior_activation", act)),
+            aux_index=m.get("posterior_aux_index"),
+            action_index=m.get("posterior_action_index"),
             **_conv_options(m, "posterior_", "critic_"),
         ),
     )

@@ -26,6 +26,12 @@ posterior_conv_strides: [2, 2, 2]
 # before (2), crash flag]); D, Q and V read all of it. E.g. [0, 5]: no previous actions (a
 # departure from the authors, against the "copycat" failure: README, turn)
 policy_aux_index: null
+# the aux and action entries Q reads (null: all; action = [acceleration, steering]). E.g. aux
+# [2, 4, 5] and action [1]: Q sees the frame, the steering and the crash flag but not the speed
+# or the acceleration, so the codes cannot be told apart by speed (README, turn: measured there,
+# the speed split went, the scores did not rise: not adopted). null: the authors' Q reads all
+posterior_aux_index: null
+posterior_action_index: null
 # D standardizes its vector inputs (aux, action) by the expert's per-entry mean and sd (set
 # before training; saved with D's weights). Under the WGAN weight clipping D is otherwise blind
 # to the speed and the action (README, turn: measured there, it did not help, not adopted).

@@ -24,6 +24,7 @@ __all__ = [
     "LAYOUTS",
     "AdditiveCodeBody",
     "AuxSubset",
+    "InputSubset",
     "Body",
     "StandardizedVectors",
     "StateBody",
@@ -336,7 +337,79 @@ def body_class(layout: str) -> type[Body]:
         raise ValueError(f"unknown layout {layout!r}; expected one of {sorted(LAYOUTS)}") from None
 
 
-class AuxSubset(nn.Module):
+class InputSubset(nn.Module):
+    """A body that reads only some entries of its vector inputs (those after the state).
+
+    ``f(state, v_0, v_1, ...) = body(state, v_0[..., index[0]], v_1[..., index[1]], ...)``;
+    ``index[i]`` None reads ``v_i`` whole, and vectors past ``len(index)`` pass whole. ``body``
+    is built for the selected sizes; ``names`` name the vectors in errors. E.g. a posterior Q
+    that must not see the speed and the acceleration, so that the codes cannot be told apart by
+    them (README, turn).
+
+    Example:
+        >>> import torch
+        >>> from infogail_trl.modules.networks import InputSubset, StateBody
+        >>> body = InputSubset(StateBody(state_shape=(4,), extra_dims=(2, 1), out_dim=1),
+        ...                    index=[[0, 5], [1]], dims=[6, 2])
+        >>> body(torch.zeros(7, 4), torch.zeros(7, 6), torch.zeros(7, 2)).shape
+        torch.Size([7, 1])
+    """
+
+    def __init__(
+        self,
+        body: nn.Module,
+        *,
+        index: Sequence[Sequence[int] | None],
+        dims: Sequence[int],
+        names: Sequence[str] | None = None,
+    ) -> None:
+        super().__init__()
+        self.names = (
+            tuple(names) if names is not None else tuple(f"input {i}" for i in range(len(dims)))
+        )
+        if len(index) != len(dims) or not index or len(self.names) != len(dims):
+            raise ValueError(
+                f"{type(self).__name__}: one index (or None) and one name per vector size, got "
+                f"{len(index)} indices and names {list(self.names)} for sizes {list(dims)}"
+            )
+        self.body = body
+        self.dims = tuple(int(d) for d in dims)
+        self._selected: list[int] = []
+        for i, (ix, dim) in enumerate(zip(index, self.dims, strict=True)):
+            if ix is None:
+                continue
+            ix = [int(j) for j in ix]
+            if not ix or len(set(ix)) != len(ix) or not all(0 <= j < dim for j in ix):
+                raise ValueError(
+                    f"{type(self).__name__}: index must be distinct entries of the {dim}-dim "
+                    f"{self.names[i]} (0..{dim - 1}), got {ix}"
+                )
+            self.register_buffer(f"index_{i}", torch.tensor(ix, dtype=torch.long), persistent=False)
+            self._selected.append(i)
+
+    @property
+    def head(self) -> nn.Module:
+        """The wrapped body's output layer."""
+        return self.body.head
+
+    def forward(self, state: torch.Tensor, *vectors: torch.Tensor) -> torch.Tensor:
+        vectors = list(vectors)
+        if len(vectors) < len(self.dims):
+            raise ValueError(
+                f"{type(self).__name__}: expected at least {len(self.dims)} vector inputs, got "
+                f"{len(vectors)}"
+            )
+        for i in self._selected:
+            if vectors[i].shape[-1] != self.dims[i]:
+                raise ValueError(
+                    f"{type(self).__name__}: {self.names[i]} must end in dim "
+                    f"{self.dims[i]}, got {tuple(vectors[i].shape)}"
+                )
+            vectors[i] = vectors[i].index_select(-1, getattr(self, f"index_{i}"))
+        return self.body(state, *vectors)
+
+
+class AuxSubset(InputSubset):
     """A body that reads only the entries ``index`` of its aux input (its second input).
 
     ``f(state, aux, x) = body(state, aux[..., index], x)``; ``body`` is built for
@@ -353,28 +426,17 @@ class AuxSubset(nn.Module):
     """
 
     def __init__(self, body: nn.Module, *, index: Sequence[int], aux_dim: int) -> None:
-        super().__init__()
-        index = [int(i) for i in index]
-        if not index or len(set(index)) != len(index) or not all(0 <= i < aux_dim for i in index):
-            raise ValueError(
-                f"AuxSubset: index must be distinct entries of the {aux_dim}-dim aux "
-                f"(0..{aux_dim - 1}), got {index}"
-            )
-        self.body = body
-        self.aux_dim = int(aux_dim)
-        self.register_buffer("index", torch.tensor(index, dtype=torch.long), persistent=False)
+        super().__init__(body, index=[index], dims=[aux_dim], names=["aux"])
 
     @property
-    def head(self) -> nn.Module:
-        """The wrapped body's output layer."""
-        return self.body.head
+    def aux_dim(self) -> int:
+        """The size of the aux vector it reads from."""
+        return self.dims[0]
 
-    def forward(self, state: torch.Tensor, aux: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
-        if aux.shape[-1] != self.aux_dim:
-            raise ValueError(
-                f"AuxSubset: aux must end in dim {self.aux_dim}, got {tuple(aux.shape)}"
-            )
-        return self.body(state, aux.index_select(-1, self.index), *rest)
+    @property
+    def index(self) -> torch.Tensor:
+        """The aux entries it reads."""
+        return self.index_0
 
 
 class StandardizedVectors(nn.Module):
@@ -460,15 +522,17 @@ def state_body(
     out_dim: int,
     layout: str = "concat",
     aux_index: Sequence[int] | None = None,
+    input_index: Sequence[int] | None = None,
     standardize_vectors: bool = False,
     **body_kwargs,
-) -> tuple[Body | AuxSubset | StandardizedVectors, list[NestedKey]]:
+) -> tuple[Body | InputSubset | StandardizedVectors, list[NestedKey]]:
     """The body of ``f(s, [aux], x)`` and its in_keys, shared by the four network builders.
 
     ``s`` is a vector (``observation_dim``) or an image / feature map (``observation_shape``);
     ``x`` is the code (policy, value) or the action (critic, posterior), the last input (the
     one added in with ``layout="additive"``). ``aux_index``: read only these aux entries
-    (:class:`AuxSubset`; ``None``: all). ``standardize_vectors``: aux and ``x`` standardized
+    (:class:`AuxSubset`; ``None``: all); ``input_index``: read only these entries of ``x``
+    (both: :class:`InputSubset`). ``standardize_vectors``: aux and ``x`` standardized
     (:class:`StandardizedVectors`, identity until fitted).
     """
     if aux_index is not None and not aux_dim:
@@ -481,13 +545,19 @@ def state_body(
         else tuple(int(s) for s in observation_shape)
     )
     read_dim = aux_dim if aux_index is None else len(aux_index)
+    read_input = input_dim if input_index is None else len(input_index)
     body = body_class(layout)(
         state_shape=state_shape,
-        extra_dims=([read_dim] if aux_dim else []) + [input_dim],
+        extra_dims=([read_dim] if aux_dim else []) + [read_input],
         out_dim=out_dim,
         **body_kwargs,
     )
-    if aux_index is not None:
+    if input_index is not None:
+        dims = ([aux_dim] if aux_dim else []) + [input_dim]
+        index = ([aux_index] if aux_dim else []) + [input_index]
+        names = (["aux"] if aux_dim else []) + [str(input_key)]
+        body = InputSubset(body, index=index, dims=dims, names=names)
+    elif aux_index is not None:
         body = AuxSubset(body, index=aux_index, aux_dim=aux_dim)
     if standardize_vectors:
         body = StandardizedVectors(body, dims=([aux_dim] if aux_dim else []) + [input_dim])

@@ -316,8 +316,13 @@ def make_posterior(
     activation: str = "tanh",
     conv_channels: Sequence[int] = (32, 64, 128),
     conv_strides: Sequence[int] = (2, 2, 2),
+    aux_index: Sequence[int] | None = None,
+    action_index: Sequence[int] | None = None,
 ) -> Posterior:
     """Build Q(c | s, a).
+
+    ``aux_index`` / ``action_index``: Q reads only these entries of the aux vector / the action
+    (:class:`~infogail_trl.modules.networks.InputSubset`; ``None``: all of it).
 
     Example:
         >>> import torch
@@ -342,6 +347,8 @@ def make_posterior(
         activation=activation,
         conv_channels=conv_channels,
         conv_strides=conv_strides,
+        aux_index=aux_index,
+        input_index=action_index,
     )
     return Posterior(
         body, in_keys=in_keys, latent_dim=latent_dim, discrete=discrete, latent_key=latent_key

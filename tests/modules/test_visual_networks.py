@@ -17,6 +17,7 @@ from infogail_trl.experiment import build_networks
 from infogail_trl.modules import (
     AdditiveCodeBody,
     AuxSubset,
+    InputSubset,
     StandardizedVectors,
     StateBody,
     conv_trunk,
@@ -327,6 +328,42 @@ def test_policy_aux_index_hides_the_other_aux_entries_from_the_policy_only():
         make_policy(observation_dim=4, action_dim=ACT, latent_dim=LAT, aux_index=[0])
     with pytest.raises(ValueError, match=r"aux must end in dim 6, got \(5, 4\)"):
         body(td["features"], torch.zeros(5, 4), td["latent"])
+
+
+def test_posterior_indices_hide_the_speed_and_acceleration_from_q_only():
+    shape = (64, 7, 13)
+    cfg = _compose(
+        "model=visual",
+        f"latent.dim={LAT}",
+        "model.posterior_aux_index=[2,4,5]",
+        "model.posterior_action_index=[1]",
+    )
+    nets = build_networks(cfg, task=_driving_task(shape))
+    body = nets.posterior.body
+    assert isinstance(body, InputSubset) and body.dims == (AUX, ACT)
+    assert body.body.mlp[0].in_features == 128 * 5 * 5 + 3 + 1  # 3 aux entries, 1 action
+    td = _driving_td(5, shape)
+    q = nets.posterior.log_prob
+    logits = q(td.clone())
+    moved = td.clone()
+    moved["aux"][:, [0, 1, 3]] += 3.0  # the speed and the previous accelerations
+    moved["action"][:, 0] = -moved["action"][:, 0]  # the acceleration
+    torch.testing.assert_close(q(moved), logits)
+    moved["action"][:, 1] = -moved["action"][:, 1]  # the steering: read
+    assert not torch.allclose(q(moved), logits)
+    # the policy, V and D read everything
+    for net in (nets.policy, nets.value, nets.critic):
+        assert all(not isinstance(m, InputSubset) for m in net.modules())
+    with pytest.raises(
+        ValueError, match=r"distinct entries of the 2-dim action \(0..1\), got \[2\]"
+    ):
+        build_networks(
+            _compose("model=visual", "model.posterior_action_index=[2]"), task=_driving_task(shape)
+        )
+    with pytest.raises(ValueError, match=r"action must end in dim 2, got \(5, 3\)"):
+        body(td["pixels_small"], td["aux"], torch.zeros(5, 3))
+    with pytest.raises(ValueError, match="one index \\(or None\\) and one name per vector size"):
+        InputSubset(body.body, index=[[0]], dims=[6, 2])
 
 
 def test_standardized_vectors_fit_the_reference_statistics_and_feed_the_body_z_scores():

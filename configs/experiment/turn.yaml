@@ -5,6 +5,11 @@
 # our D is high on generated pairs, hence -D), posterior Adam 1e-4 x 50 steps. One departure:
 # D's weight 1.0, not the authors' 0.2 (README, turn: with 0.2 log Q outweighed D and the codes
 # split by speed; Q held-out 0.733 -> 0.820 on 3 seeds; docs/results/cpu_turn_d02 keeps 0.2).
+# Two more, measured (README, turn): Q reads the frame, the steering, the previous steerings and
+# the crash flag, not the speed or the acceleration (model.posterior_aux_index /
+# posterior_action_index below): with the authors' Q the codes split by speed, not by lane
+# (Q held-out 0.820 -> 0.868 on 3 seeds; docs/results/cpu_turn_qall keeps the authors' Q); and
+# 120 iterations under the cpu profile (configs/budget/cpu_turn.yaml), every row alike.
 # The policy and V read the frozen trunk's `features` (env.features: the CPU profile), D and Q
 # the 50x50 frame.
 # Departures from the authors' (measured, see README) are stated where made.
@@ -17,6 +22,10 @@ defaults:
 name: turn_infogail
 latent:
   dim: 2
+model:
+  # aux = [speed, previous action (2), the one before (2), crash flag], action = [acc, steer]
+  posterior_aux_index: [2, 4, 5]
+  posterior_action_index: [1]
 env:
   # the authors' 10 trajectories per iteration
   n_envs: 10

@@ -243,8 +243,9 @@ def test_the_visual_presets_build(name):
 
 
 def test_a_profile_cuts_one_task_only_through_its_budget_file():
-    """configs/budget/<profile>_<env>.yaml: cpu_traffic cuts traffic's envs and iterations;
-    pass under the same profile keeps its own (no budget file for it)."""
+    """configs/budget/<profile>_<env>.yaml: cpu_traffic cuts traffic's envs and iterations,
+    cpu_turn raises turn's iterations; pass under the same profile keeps its own (no budget
+    file for it)."""
 
     def composed(*overrides):
         with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
@@ -260,6 +261,13 @@ def test_a_profile_cuts_one_task_only_through_its_budget_file():
     assert traffic_cpu.trainer.posterior_steps == 0  # no code: nothing for Q to infer
     pass_cpu = composed("experiment=pass", "profile=cpu")
     assert (pass_cpu.env.n_envs, pass_cpu.trainer.iterations) == (10, 60)
+    # cpu_turn: 120 iterations for every turn row; the quick profile has no turn budget file
+    for row in ("turn", "turn_gail", "turn_bc"):
+        turn_cpu = composed(f"experiment={row}", "profile=cpu")
+        assert (turn_cpu.env.n_envs, turn_cpu.trainer.iterations) == (10, 120)
+        assert list(turn_cpu.model.posterior_aux_index) == [2, 4, 5]
+        assert list(turn_cpu.model.posterior_action_index) == [1]
+    assert composed("experiment=turn", "profile=quick").trainer.iterations != 120
     assert composed("experiment=traffic_bc", "profile=quick").env.horizon == 20
     # reward augmentation is a config group: lane_speed on traffic, none elsewhere
     assert traffic.trainer.lambda_env == 1.0 and pass_cpu.trainer.lambda_env == 0.0

@@ -28,7 +28,7 @@ algo:
   name: bc
   adversarial: false
 trainer:
-  iterations: 60
+  iterations: 120
   replay_buffer: true
   replay_buffer_size: 7500
   critic_loss: wgan
@@ -109,6 +109,13 @@ model:
   - 2
   - 2
   policy_aux_index: null
+  posterior_aux_index:
+  - 2
+  - 4
+  - 5
+  posterior_action_index:
+  - 1
+  critic_standardize_vectors: null
   log_std:
   - -2.8
   - -2.5

@@ -28,7 +28,7 @@ algo:
   name: infogail
   adversarial: true
 trainer:
-  iterations: 60
+  iterations: 120
   replay_buffer: true
   replay_buffer_size: 7500
   critic_loss: wgan
@@ -109,6 +109,13 @@ model:
   - 2
   - 2
   policy_aux_index: null
+  posterior_aux_index:
+  - 2
+  - 4
+  - 5
+  posterior_action_index:
+  - 1
+  critic_standardize_vectors: null
   log_std:
   - -2.8
   - -2.5
@@ -118,7 +125,7 @@ model:
 name: turn_infogail
 seed: 2
 device: auto
-resume: docs/results/cpu_turn_d1/runs/turn_infogail/seed2/checkpoint.pt
+resume: outputs/turn_qsteer120/runs/turn_infogail/seed2/checkpoint.pt
 resume_allow_config_change: false
 threads: 1
 data_root: /work/main

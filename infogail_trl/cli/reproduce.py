@@ -801,24 +801,39 @@ def _trunk_text(cfg: DictConfig) -> str:
     return f"{trunk.arch} cut at {trunk.layer}{resize}, weights **{trunk.weights_source}**"
 
 
-def _settings_markdown(cfg: DictConfig) -> str:
-    rows = [
-        ("trunk (env.features)", _trunk_text(cfg)),
-        ("frame (env.frame)", f"{cfg.env.frame.height}x{cfg.env.frame.width}"),
-        ("demonstrations per mode", str(cfg.env.demos.episodes_per_mode)),
-        (
-            "held-out split",
+def _settings_markdown(configs: Mapping[str, DictConfig]) -> str:
+    """The settings table of the page: one column per task (``configs``: task -> a run's config)."""
+
+    def column(cfg: DictConfig) -> list[str]:
+        return [
+            _trunk_text(cfg),
+            f"{cfg.env.frame.height}x{cfg.env.frame.width}",
+            str(cfg.env.demos.episodes_per_mode),
             f"heldout_share {OmegaConf.select(cfg, 'env.demos.heldout_share', default=0.0)}, "
             f"split_seed {OmegaConf.select(cfg, 'env.demos.split_seed', default=0)}",
-        ),
-        ("iterations (InfoGAIL, GAIL)", str(cfg.trainer.iterations)),
-        ("envs per iteration", str(cfg.env.n_envs)),
-        ("BC epochs", str(cfg.trainer.bc_epochs)),
-        ("evaluation rollouts per code", str(cfg.eval.episodes_per_code)),
-        ("device / threads", f"{cfg.get('device', 'auto')} / {cfg.get('threads', 1)}"),
+            str(cfg.trainer.iterations),
+            str(cfg.env.n_envs),
+            str(cfg.trainer.bc_epochs),
+            str(cfg.eval.episodes_per_code),
+            f"{cfg.get('device', 'auto')} / {cfg.get('threads', 1)}",
+        ]
+
+    labels = (
+        "trunk (env.features)",
+        "frame (env.frame)",
+        "demonstrations per mode",
+        "held-out split",
+        "iterations (InfoGAIL, GAIL)",
+        "envs per iteration",
+        "BC epochs",
+        "evaluation rollouts per code",
+        "device / threads",
+    )
+    columns = [column(cfg) for cfg in configs.values()]
+    lines = ["| setting | " + " | ".join(configs) + " |", "|---|" + "---|" * len(configs)]
+    lines += [
+        f"| {label} | " + " | ".join(c[i] for c in columns) + " |" for i, label in enumerate(labels)
     ]
-    lines = ["| setting | value |", "|---|---|"]
-    lines += [f"| {k} | {v} |" for k, v in rows]
     return "\n".join(lines)
 
 
@@ -1363,6 +1378,9 @@ def reproduce(
     )
     options = TABLE1_OPTIONS.get(profile, {})
     cfg = runs[0].config
+    first_configs: dict[str, DictConfig] = {}
+    for run in runs:
+        first_configs.setdefault(run.task, run.config)
     lines = [
         f"# Visual InfoGAIL results: profile `{profile}`",
         "",
@@ -1380,11 +1398,11 @@ def reproduce(
         "uninterrupted `infogail-train` run: same config and algorithm, not the same numbers "
         "(with `--progress-points 2`, BC init and end, its one resume precedes any iteration).",
         "",
-        f"Settings of profile `{profile}` for {runs[0].task} (configs/profile/{profile}.yaml "
-        "after the task's experiment preset; a task's own cuts, if any, in "
+        f"Settings of profile `{profile}` by task (configs/profile/{profile}.yaml after the "
+        "task's experiment preset; a task's own cuts, if any, in "
         f"configs/budget/{profile}_<task>.yaml):",
         "",
-        _settings_markdown(cfg),
+        _settings_markdown(first_configs),
         "",
     ]
     if missing:

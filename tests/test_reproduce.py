@@ -307,3 +307,16 @@ def test_a_copy_without_checkpoints_reuses_table1_from_its_cache(reproduced, tmp
             data_root=demos,
             results_only=True,
         )
+
+
+def test_the_settings_table_has_one_column_per_task():
+    """results.md's settings: each task's own (cpu: pass 60 iterations, turn 120, traffic 40)."""
+    configs = {
+        task: reproduce.compose_run_config(task, "infogail", profile="cpu", seed=0, data_root=".")
+        for task in ("pass", "turn", "traffic")
+    }
+    table = reproduce._settings_markdown(configs).splitlines()
+    assert table[0] == "| setting | pass | turn | traffic |"
+    assert "| iterations (InfoGAIL, GAIL) | 60 | 120 | 40 |" in table
+    assert "| envs per iteration | 10 | 10 | 4 |" in table
+    assert all(row.count("|") == 5 for row in table)

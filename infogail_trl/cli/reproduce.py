@@ -801,39 +801,31 @@ def _trunk_text(cfg: DictConfig) -> str:
     return f"{trunk.arch} cut at {trunk.layer}{resize}, weights **{trunk.weights_source}**"
 
 
-def _settings_markdown(configs: Mapping[str, DictConfig]) -> str:
-    """The settings table of the page: one column per task (``configs``: task -> a run's config)."""
-
-    def column(cfg: DictConfig) -> list[str]:
-        return [
-            _trunk_text(cfg),
-            f"{cfg.env.frame.height}x{cfg.env.frame.width}",
-            str(cfg.env.demos.episodes_per_mode),
+def _settings_rows(cfg: DictConfig) -> list[tuple[str, str]]:
+    """(setting, value) of one run's config, as the page's settings table lists them."""
+    return [
+        ("trunk (env.features)", _trunk_text(cfg)),
+        ("frame (env.frame)", f"{cfg.env.frame.height}x{cfg.env.frame.width}"),
+        ("demonstrations per mode", str(cfg.env.demos.episodes_per_mode)),
+        (
+            "held-out split",
             f"heldout_share {OmegaConf.select(cfg, 'env.demos.heldout_share', default=0.0)}, "
             f"split_seed {OmegaConf.select(cfg, 'env.demos.split_seed', default=0)}",
-            str(cfg.trainer.iterations),
-            str(cfg.env.n_envs),
-            str(cfg.trainer.bc_epochs),
-            str(cfg.eval.episodes_per_code),
-            f"{cfg.get('device', 'auto')} / {cfg.get('threads', 1)}",
-        ]
-
-    labels = (
-        "trunk (env.features)",
-        "frame (env.frame)",
-        "demonstrations per mode",
-        "held-out split",
-        "iterations (InfoGAIL, GAIL)",
-        "envs per iteration",
-        "BC epochs",
-        "evaluation rollouts per code",
-        "device / threads",
-    )
-    columns = [column(cfg) for cfg in configs.values()]
-    lines = ["| setting | " + " | ".join(configs) + " |", "|---|" + "---|" * len(configs)]
-    lines += [
-        f"| {label} | " + " | ".join(c[i] for c in columns) + " |" for i, label in enumerate(labels)
+        ),
+        ("iterations (InfoGAIL, GAIL)", str(cfg.trainer.iterations)),
+        ("envs per iteration", str(cfg.env.n_envs)),
+        ("BC epochs", str(cfg.trainer.bc_epochs)),
+        ("evaluation rollouts per code", str(cfg.eval.episodes_per_code)),
+        ("device / threads", f"{cfg.get('device', 'auto')} / {cfg.get('threads', 1)}"),
     ]
+
+
+def _settings_markdown(configs: Mapping[str, DictConfig]) -> str:
+    """The settings table of the page: one column per task (``configs``: task -> a run's config)."""
+    columns = [_settings_rows(cfg) for cfg in configs.values()]
+    lines = ["| setting | " + " | ".join(configs) + " |", "|---|" + "---|" * len(configs)]
+    for i, (label, _) in enumerate(columns[0]):
+        lines.append(f"| {label} | " + " | ".join(column[i][1] for column in columns) + " |")
     return "\n".join(lines)
 
 

@@ -10,6 +10,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from infogail_trl.cli import reproduce
+from infogail_trl.reproduce import training
 
 TABLE1_ROWS = ("Chance", "K-means", "PCA", "InfoGAIL (Q)", "SVM", "CNN")
 
@@ -36,7 +37,7 @@ def no_training(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("infogail-reproduce trained a run it should have skipped")
 
-    monkeypatch.setattr(reproduce, "run_training", refuse)
+    monkeypatch.setattr(training, "run_training", refuse)
 
 
 def _results(out):
@@ -282,7 +283,7 @@ def test_a_copy_without_checkpoints_reuses_table1_from_its_cache(reproduced, tmp
         raise AssertionError("Table 1 was refitted although its cache matches")
 
     monkeypatch.setattr(evaluation, "mode_classifier_table", no_fit)
-    monkeypatch.setattr(reproduce, "run_training", no_fit)
+    monkeypatch.setattr(training, "run_training", no_fit)
     argv = ["--profile", "quick", "--tasks", "pass", "--seeds", "0", "--out", str(copy)]
     assert reproduce.main([*argv, "--data-root", str(demos), "--results-only"]) == 0
 
@@ -315,7 +316,7 @@ def test_the_settings_table_has_one_column_per_task():
         task: reproduce.compose_run_config(task, "infogail", profile="cpu", seed=0, data_root=".")
         for task in ("pass", "turn", "traffic")
     }
-    table = reproduce._settings_markdown(configs).splitlines()
+    table = reproduce.settings_markdown(configs).splitlines()
     assert table[0] == "| setting | pass | turn | traffic |"
     assert "| iterations (InfoGAIL, GAIL) | 60 | 120 | 40 |" in table
     assert "| envs per iteration | 10 | 10 | 4 |" in table

@@ -16,6 +16,7 @@ import threading
 import pytest
 
 from infogail_trl.cli import reproduce
+from infogail_trl.reproduce import training
 
 HOLDER = textwrap.dedent(
     """
@@ -54,8 +55,8 @@ def trainings(monkeypatch):
         (run_dir / "metrics.json").write_text(json.dumps(metrics))
         return metrics
 
-    monkeypatch.setattr(reproduce, "run_training", train)
-    monkeypatch.setattr(reproduce, "_WAIT_S", 0.05)
+    monkeypatch.setattr(training, "run_training", train)
+    monkeypatch.setattr(training, "_WAIT_S", 0.05)
     return calls
 
 

@@ -1,0 +1,170 @@
+"""Training the planned runs: each holds its folder's file lock while it trains (processes
+share the runs out), in stages that resume the previous stage's checkpoint."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from filelock import FileLock, Timeout
+
+from infogail_trl._threads import torch_threads
+from infogail_trl.cli.train import run_training
+from infogail_trl.reproduce.log import log_progress
+from infogail_trl.reproduce.plan import (
+    PlannedRun,
+    ReproduceError,
+    read_json,
+    stage_config,
+    write_json,
+)
+
+__all__ = ["RunHeldElsewhere", "ensure_run", "train_runs"]
+
+MANIFEST = "reproduce.json"
+#: Held (``flock``) by the process training a run, in its folder; the OS drops it when that
+#: process ends, however it ends.
+_LOCK = "training.lock"
+#: Seconds between looks at runs that another process is training (without ``--train-only``).
+_WAIT_S = 30.0
+
+
+class RunHeldElsewhere(ReproduceError):
+    """Another process is training this run (it holds the run folder's lock)."""
+
+
+def ensure_run(run: PlannedRun, *, force: bool = False) -> bool:
+    """Train ``run`` unless it is complete; returns whether anything was trained.
+
+    The training holds the run folder's lock (``training.lock``, an OS file lock: released
+    when the process ends, however it ends); a run another process holds raises
+    :class:`RunHeldElsewhere`, so processes that plan the same runs share them out instead of
+    training one twice. ``force`` deletes the folder's contents first. A folder with a
+    checkpoint and no complete metrics continues from the checkpoint. Each stage
+    (:attr:`PlannedRun.stages`) is a :func:`~infogail_trl.cli.train.run_training` to that many
+    iterations, resuming the previous stage's checkpoint; a staged run's evaluation after each
+    stage is kept as ``progress/iter_<k>.pt`` (trajectories) and ``.json`` (metrics), and its
+    ``metrics.json`` reports the stages' summed ``train_wall_time_s``. ``reproduce.json`` in
+    the folder records the wall time of what this call ran (training and evaluations).
+    """
+    if not force:
+        run.check_config()
+        if run.complete():
+            return False
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(run.run_dir / _LOCK, timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise RunHeldElsewhere(
+            f"{run.name}: another process is training it (it holds {lock.lock_file})"
+        ) from None
+    try:
+        if force:
+            _clear_run_dir(run.run_dir)
+        run.check_config()  # again: the holder before us may have written it
+        return not run.complete() and _train_stages(run)
+    finally:
+        lock.release()
+
+
+def train_runs(runs: Sequence[PlannedRun], *, force: bool = False, wait: bool = True) -> set[str]:
+    """:func:`ensure_run` every run in turn; returns the names of those it trained.
+
+    A run that another process is training is passed over; with ``wait`` it is waited for
+    once the others are done (and trained here if that process ended without finishing it),
+    so ``runs`` are all complete on return. ``force`` retrains what this call reaches first,
+    not what it waited for.
+
+    Example:
+        >>> train_runs([])
+        set()
+    """
+    trained: set[str] = set()
+    pending, told = list(runs), set()
+    while pending:
+        held = []
+        for run in pending:
+            try:
+                if ensure_run(run, force=force):
+                    trained.add(run.name)
+                else:
+                    log_progress(f"{run.name}: complete, skipped ({run.run_dir / 'metrics.json'})")
+            except RunHeldElsewhere as err:
+                if run.name not in told:
+                    log_progress(f"{err}: {'waiting for it' if wait else 'left to it'}")
+                    told.add(run.name)
+                held.append(run)
+        if not wait or not held:
+            break
+        time.sleep(_WAIT_S)
+        pending, force = held, False
+    return trained
+
+
+def _clear_run_dir(run_dir: Path) -> None:
+    """Delete what a run folder holds but its lock (``--force``)."""
+    for child in run_dir.iterdir():
+        if child.name == _LOCK:
+            continue
+        shutil.rmtree(child) if child.is_dir() else child.unlink()
+
+
+def _train_stages(run: PlannedRun) -> bool:
+    """Train ``run``'s missing stages (its folder's lock held); returns ``True``."""
+    progress = run.run_dir / "progress"
+    staged = len(run.stages) > 1
+    timing = read_json(run.run_dir / MANIFEST) or {"wall_s": 0.0}
+    trained = False
+    for k, stage in enumerate(run.stages):
+        if staged and (progress / f"iter_{stage}.json").is_file():
+            continue
+        checkpoint = run.run_dir / "checkpoint.pt"
+        resume = checkpoint if checkpoint.is_file() else None
+        if resume is not None and run.adversarial:
+            done = int(
+                torch.load(resume, map_location="cpu", weights_only=False, mmap=True)["iteration"]
+            )
+            if done > stage:
+                raise ReproduceError(
+                    f"{resume}: {run.name} is at iteration {done}, past the evaluation point "
+                    f"{stage} of {run.stages} (other --progress-points than it was trained "
+                    "with?); retrain it with --force"
+                )
+        log_progress(
+            f"{run.name}: training to iteration {stage} (stage {k + 1}/{len(run.stages)})"
+            + (f", continuing {checkpoint}" if resume else "")
+        )
+        t0, trained = time.perf_counter(), True
+        with torch_threads(int(run.config.get("threads", 1))):
+            metrics = run_training(stage_config(run, stage, resume), run.run_dir)
+        timing["wall_s"] = round(float(timing["wall_s"]) + time.perf_counter() - t0, 2)
+        write_json(run.run_dir / MANIFEST, timing)
+        if staged:
+            progress.mkdir(exist_ok=True)
+            shutil.copyfile(run.run_dir / "eval_trajectories.pt", progress / f"iter_{stage}.pt")
+            write_json(progress / f"iter_{stage}.json", metrics)
+    if staged:
+        _sum_stage_times(run)
+    return trained
+
+
+def _sum_stage_times(run: PlannedRun) -> None:
+    """The final ``metrics.json`` (and ``report.md``) of a staged run: summed stage times."""
+    from infogail_trl import evaluation
+
+    stages = [read_json(run.run_dir / "progress" / f"iter_{k}.json") for k in run.stages]
+    metrics = dict(run.metrics or {})
+    metrics["train_wall_time_stages_s"] = [float(s["train_wall_time_s"]) for s in stages]
+    metrics["train_wall_time_s"] = round(sum(metrics["train_wall_time_stages_s"]), 2)
+    metrics["progress_stages"] = list(run.stages)
+    evaluation.write_report(
+        run.run_dir,
+        metrics=metrics,
+        config_yaml=(run.run_dir / "config.yaml").read_text(),
+        figures=sorted((run.run_dir / "figures").glob("*.png")),
+        title=str(run.config.name),
+    )

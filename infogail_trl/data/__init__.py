@@ -18,19 +18,17 @@ from infogail_trl.data.errors import (
     DemoIntegrityWarning,
     DemoSchemaError,
     DemoTruncatedError,
+    DemoTruncatedWarning,
     DemoVersionError,
     NotADemoFileError,
 )
+from infogail_trl.data.file_reader import KeySpec
 from infogail_trl.data.format import FORMAT_VERSION
+from infogail_trl.data.info import DemoInfo, demo_info, read_demo_metadata
 from infogail_trl.data.reader import (
-    DemoInfo,
-    DemoTruncatedWarning,
-    KeySpec,
     count_demo_steps,
-    demo_info,
     iter_episodes,
     load_demos,
-    read_demo_metadata,
     resolve_demo_paths,
 )
 from infogail_trl.data.recorders import (

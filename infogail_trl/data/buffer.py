@@ -19,9 +19,9 @@ from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import TensorStorage
 
 from infogail_trl.data.errors import DemoCorruptError
+from infogail_trl.data.file_reader import OnTruncated
 from infogail_trl.data.reader import (
     KeyLike,
-    OnTruncated,
     PathsLike,
     count_demo_steps,
     iter_episodes,

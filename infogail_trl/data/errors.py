@@ -21,6 +21,7 @@ __all__ = [
     "DemoIntegrityWarning",
     "DemoSchemaError",
     "DemoTruncatedError",
+    "DemoTruncatedWarning",
     "DemoVersionError",
     "NotADemoFileError",
 ]
@@ -67,3 +68,7 @@ class DemoIntegrityWarning(UserWarning):
     """Data that a file cannot vouch for: it loaded, but the file offers no check that it is right
     (a chunk without CRC in a file without data-section CRC), or episodes may be missing (gaps in
     the episode indices of a file that another program wrote)."""
+
+
+class DemoTruncatedWarning(UserWarning):
+    """A truncated file was read: its complete episodes were kept, the rest was lost."""

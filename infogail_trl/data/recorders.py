@@ -19,7 +19,7 @@ from typing import Any
 from infogail_trl.data import format as fmt
 from infogail_trl.data._scan import tail_is_complete
 from infogail_trl.data.errors import DemoTruncatedError
-from infogail_trl.data.reader import read_demo_metadata
+from infogail_trl.data.info import read_demo_metadata
 from infogail_trl.data.writer import Compression, DemoWriter
 
 __all__ = [

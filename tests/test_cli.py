@@ -215,6 +215,16 @@ def test_resume_as_written_continues_in_its_folder(runs, tmp_path):
     assert "iterations: 4" in (run / "config.yaml").read_text()
 
 
+def test_a_fresh_run_in_a_used_folder_starts_its_logs_afresh(runs, tmp_path):
+    """A start killed before its first checkpoint left rows: the next start must not append."""
+    run = tmp_path / "killed_early"
+    reward_csv = run / "logs" / "scalars" / "reward.csv"
+    reward_csv.parent.mkdir(parents=True)
+    reward_csv.write_text("1,0.25\n2,0.5\n3,0.75\n")
+    run_training(compose_cfg("circles", runs["circles"].parent), run)
+    assert _steps(reward_csv) == [1, 2]
+
+
 def test_resume_refuses_a_changed_config_naming_the_fields(runs, tmp_path):
     checkpoint = runs["circles"] / "checkpoint.pt"
     root = runs["circles"].parent

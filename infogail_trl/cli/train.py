@@ -170,7 +170,8 @@ def _make_logger(cfg: DictConfig, run_dir: Path) -> Any:
 
 
 def _truncate_csv_logs(run_dir: Path, iteration: int) -> None:
-    """Drop CSV log rows logged after ``iteration`` (a run killed after its last checkpoint).
+    """Drop CSV log rows logged after ``iteration`` (a run killed after its last checkpoint;
+    ``-1``: every row, for a fresh run in a folder an earlier start left logs in).
 
     torchrl's ``CSVLogger`` appends to existing files, so the resumed run's rows follow.
     """
@@ -186,8 +187,10 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
     With ``cfg.resume`` (a checkpoint or its folder) the config is first checked against the
     checkpoint's (:func:`check_resume_config`), then training continues from it, appending to
-    the CSV logs in ``run_dir``. Torch's intra-op threads are held at ``cfg.threads`` for the
-    whole run (:func:`~infogail_trl._threads.torch_threads`) and restored on return.
+    the CSV logs in ``run_dir``; without, CSV logs already in ``run_dir`` (an earlier start,
+    killed before its first checkpoint, or a run replaced) are emptied first. Torch's intra-op
+    threads are held at ``cfg.threads`` for the whole run
+    (:func:`~infogail_trl._threads.torch_threads`) and restored on return.
     """
     with torch_threads(int(cfg.get("threads", 1))):
         return _run_training(cfg, run_dir)
@@ -203,6 +206,8 @@ def _run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         checkpoint = _checkpoint_path(resume)
         check_resume_config(cfg, checkpoint)
     run_dir.mkdir(parents=True, exist_ok=True)
+    if checkpoint is None:  # a fresh run replaces the logs of an earlier start in its folder
+        _truncate_csv_logs(run_dir, -1)
     config_yaml = OmegaConf.to_yaml(cfg, resolve=True)
     (run_dir / "config.yaml").write_text(config_yaml)
     t0 = time.perf_counter()

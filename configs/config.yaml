@@ -3,6 +3,10 @@
 defaults:
   - env: circles
   - algo: infogail
+  # the Wasserstein critic's Lipschitz constraint of the presets' WGAN rows (pass, turn, traffic:
+  # clip, the paper's): clip | gp; rows whose own file sets a GAN critic (traffic_no_wgan,
+  # traffic_gail) keep it
+  - wgan: null
   # lambda0 x the env's own reward (paper, section 3.2): none | lane_speed (traffic)
   - reward_augmentation: none
   - policy_opt: trpo

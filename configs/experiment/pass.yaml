@@ -10,6 +10,7 @@ defaults:
   - override /algo: infogail
   - override /model: visual
   - override /policy_opt: trpo
+  - override /wgan: clip
 
 name: pass_infogail
 latent:
@@ -26,9 +27,6 @@ trainer:
   replay_buffer: true
   # the authors' 75 paths of 100 steps
   replay_buffer_size: 7500
-  critic_loss: wgan
-  critic_lr: 5.0e-5
-  critic_clip: 0.01
   critic_reward: wgan
   critic_reward_scale: 0.1
   critic_reward_offset: 2.0

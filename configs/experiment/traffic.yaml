@@ -1,6 +1,7 @@
 # @package _global_
 # Table 2 (paper, section 4.5), row "InfoGAIL (ours)": long-horizon driving among IDM/MOBIL cars
-# with every technique: a WGAN critic with weight clipping (RMSprop 5e-5, +-0.01), reward
+# with every technique: a WGAN critic with weight clipping (wgan=clip: RMSprop 5e-5, +-0.01;
+# wgan=gp swaps in a gradient penalty for this row, \RA and \RB: README, traffic), reward
 # augmentation (reward_augmentation=lane_speed: lambda0 = 1 times the speed along the lane /
 # 30 m/s, "drive faster"), a generated-sample replay buffer; TRPO, BC initialisation, the pass preset's
 # reward r = 2 + 0.1 * (-D) (+ lambda0 * speed), the 2 per step alive being the termination
@@ -14,6 +15,7 @@ defaults:
   - override /model: visual
   - override /policy_opt: trpo
   - override /reward_augmentation: lane_speed
+  - override /wgan: clip
 
 name: traffic_infogail
 latent:
@@ -26,9 +28,6 @@ trainer:
   replay_buffer: true
   # the authors' 75 paths, of 500 steps here
   replay_buffer_size: 37500
-  critic_loss: wgan
-  critic_lr: 5.0e-5
-  critic_clip: 0.01
   critic_reward: wgan
   critic_reward_scale: 0.1
   critic_reward_offset: 2.0

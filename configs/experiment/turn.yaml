@@ -18,6 +18,7 @@ defaults:
   - override /algo: infogail
   - override /model: visual
   - override /policy_opt: trpo
+  - override /wgan: clip
 
 name: turn_infogail
 latent:
@@ -38,9 +39,6 @@ trainer:
   replay_buffer: true
   # the authors' 75 paths of 100 steps
   replay_buffer_size: 7500
-  critic_loss: wgan
-  critic_lr: 5.0e-5
-  critic_clip: 0.01
   critic_reward: wgan
   critic_reward_scale: 1.0
   critic_reward_offset: 1.2

@@ -280,6 +280,31 @@ def test_a_profile_cuts_one_task_only_through_its_budget_file():
         assert cfg.eval.seed_offset == 1_000_000 and cfg.trainer.lambda_info == 0.0
 
 
+def test_wgan_gp_swaps_the_critic_of_the_wgan_rows_of_table_2_alone():
+    """`wgan=gp` on the command line: InfoGAIL, \\RA and \\RB get WGAN-GP; the GAN rows' configs
+    are the default's, key for key (so their runs serve both tables)."""
+
+    def composed(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            return OmegaConf.to_container(
+                compose("config", overrides=[*overrides, "profile=cpu"]), resolve=False
+            )
+
+    for row in ("traffic", "traffic_no_ra", "traffic_no_rb"):
+        clip, gp = composed(f"experiment={row}"), composed(f"experiment={row}", "wgan=gp")
+        assert (clip["trainer"]["critic_loss"], clip["trainer"]["critic_lr"]) == ("wgan", 5e-5)
+        assert clip["trainer"]["critic_clip"] == 0.01
+        assert (gp["trainer"]["critic_loss"], gp["trainer"]["critic_lr"]) == ("wgan_gp", 1e-3)
+        gp["trainer"].update(critic_loss="wgan", critic_lr=5e-5)
+        assert gp == clip  # nothing else changes
+    for row in ("traffic_no_wgan", "traffic_gail"):
+        default = composed(f"experiment={row}")
+        assert default["trainer"]["critic_loss"] == "gan"
+        assert composed(f"experiment={row}", "wgan=gp") == default
+    for row in ("pass", "turn_gail"):  # the visual presets' WGAN critics too
+        assert composed(f"experiment={row}", "wgan=gp")["trainer"]["critic_loss"] == "wgan_gp"
+
+
 # ------------------------------------------------------------------ the ego sequence
 def _rollout(n: int = 3, steps: int = 5) -> TensorDict:
     ego = torch.arange(n * steps * 8, dtype=torch.float32).view(n, steps, 8)

@@ -204,8 +204,9 @@ class DrivingTask(Task):
     Config (``configs/env/<scenario>.yaml``): ``n_envs``, ``horizon`` (steps at 10 Hz; sets the
     scenario's ``duration``), ``frame`` (``width``, ``height`` of ``pixels``), ``small_size``
     (side of ``pixels_small``, 50), ``scenario`` (highway-env config overrides), ``expert``
-    (the expert's parameter ranges, ``{name: [low, high]}``), ``demos`` (``path``,
-    ``episodes_per_mode``, ``seed``).
+    (the expert's parameter ranges, ``{name: [low, high]}``), ``expert_noise`` (optional: the
+    expert's OU noise when recording, ``{theta, sigma: [acc, steer]}``; default 0.3, [0.06, 0.08]),
+    ``demos`` (``path``, ``episodes_per_mode``, ``seed``).
     """
 
     scenario: ClassVar[str] = ""
@@ -326,11 +327,17 @@ class DrivingTask(Task):
                 {
                     "scenario": dict(self.config.get("scenario") or {}),
                     "expert": dict(self.config.get("expert") or {}),
+                    # only when set, so files recorded before the key existed still match
+                    **({"noise": noise} if (noise := self._expert_noise()) else {}),
                 },
                 sort_keys=True,
             ),
             "labels": str(demos.get("labels", "executed")),
         }
+
+    def _expert_noise(self) -> dict[str, Any]:
+        noise = self.config.get("expert_noise") or {}
+        return {k: (list(v) if k == "sigma" else v) for k, v in dict(noise).items()}
 
     def ensure_demos(self, path: Path) -> Path:
         return ensure_driving_demos(path, env=self.scenario, **self.recorder_config())
@@ -536,12 +543,36 @@ def _parse_overrides(config: str) -> dict[str, Any]:
         parsed = json.loads(config) if config else {}
     except json.JSONDecodeError as err:
         raise ValueError(f"driving recorder: --config must be a JSON object: {err}") from None
-    if not isinstance(parsed, dict) or set(parsed) - {"scenario", "expert"}:
+    if not isinstance(parsed, dict) or set(parsed) - {"scenario", "expert", "noise"}:
         raise ValueError(
             "driving recorder: --config must be a JSON object with keys 'scenario' (highway-env "
-            f"config) and/or 'expert' (parameter ranges), got {config!r}"
+            "config), 'expert' (parameter ranges) and/or 'noise' (the expert's OU noise: "
+            f"'theta', 'sigma' [acc, steer]), got {config!r}"
+        )
+    noise = parsed.get("noise") or {}
+    if not isinstance(noise, dict) or set(noise) - {"theta", "sigma"}:
+        raise ValueError(
+            "driving recorder: --config 'noise' must be an object with keys 'theta' and/or "
+            f"'sigma' ([acc, steer]), got {noise!r}"
+        )
+    if "sigma" in noise and (not isinstance(noise["sigma"], list) or len(noise["sigma"]) != 2):
+        raise ValueError(
+            "driving recorder: --config noise.sigma must be [acc, steer] (2 numbers), got "
+            f"{noise['sigma']!r}"
         )
     return parsed
+
+
+def _expert_options(config: str) -> dict[str, Any]:
+    """The expert's keyword arguments from the recorder's ``config`` JSON: its parameter
+    ranges (``"expert"``) and its OU noise (``"noise"``: ``theta``, ``sigma`` [acc, steer])."""
+    parsed = _parse_overrides(config)
+    noise = parsed.get("noise") or {}
+    return {
+        "params": dict(parsed.get("expert") or {}),
+        **({"noise_theta": float(noise["theta"])} if "theta" in noise else {}),
+        **({"noise_sigma": tuple(float(v) for v in noise["sigma"])} if "sigma" in noise else {}),
+    }
 
 
 def _recording_gym_config(*, horizon: int, width: int, height: int, config: str) -> dict[str, Any]:
@@ -590,7 +621,7 @@ def record_driving_demos(
         )
     if labels not in ACTION_LABELS:
         raise ValueError(f"{env} recorder: labels must be one of {ACTION_LABELS}, got {labels!r}")
-    expert_ranges = dict(_parse_overrides(config).get("expert") or {})
+    expert_options = _expert_options(config)
     gym_config = _recording_gym_config(horizon=horizon, width=width, height=height, config=config)
     torch_env = make_driving_env(env, config=gym_config, small_size=small_size)
     gym_env = torch_env.base_env._env
@@ -603,9 +634,7 @@ def record_driving_demos(
                 while True:
                     env_seed, expert_seed = episode_seeds(seed, mode, attempts[mode])
                     attempts[mode] += 1
-                    expert = make_driving_expert(
-                        env, mode=mode, seed=expert_seed, params=expert_ranges
-                    )
+                    expert = make_driving_expert(env, mode=mode, seed=expert_seed, **expert_options)
                     episode = _expert_episode(
                         torch_env, gym_env, expert, env_seed, horizon, labels=labels
                     )
@@ -673,7 +702,7 @@ def _recorder_metadata(
     config: str,
     labels: str,
 ) -> dict[str, Any]:
-    expert = make_driving_expert(env, mode=0, params=_parse_overrides(config).get("expert") or {})
+    expert = make_driving_expert(env, mode=0, **_expert_options(config))
     return {
         "env_config": {
             "gym_id": GYM_IDS[env],
@@ -714,7 +743,8 @@ def _recorder(env: str, description: str, *, episodes: int, horizon: int) -> Rec
                 "config",
                 str,
                 "{}",
-                'JSON overrides: {"scenario": {highway-env config}, "expert": {ranges}}',
+                'JSON overrides: {"scenario": {highway-env config}, "expert": {ranges}, '
+                '"noise": {"theta": 0.3, "sigma": [acc, steer]}}',
             ),
             RecorderOption(
                 "labels",

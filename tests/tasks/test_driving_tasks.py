@@ -200,6 +200,51 @@ def test_intended_labels_are_the_commands_the_noise_moved_the_car_away_from(tmp_
         record_demos(tmp_path / "bad.mcap", labels="noisy", **options)
 
 
+def test_the_recording_noise_is_a_config_option_and_zero_noise_executes_the_command(tmp_path):
+    """``{"noise": {"sigma": [acc, steer]}}`` sets the expert's OU noise: without noise the
+    executed action is the command; more steering noise moves the car more (DART's knob)."""
+    options = dict(env="pass", episodes_per_mode=1, horizon=40, width=32, height=16)
+    quiet = json.dumps({"noise": {"sigma": [0.0, 0.0]}})
+    record_demos(tmp_path / "executed.mcap", config=quiet, **options)
+    record_demos(tmp_path / "intended.mcap", config=quiet, labels="intended", **options)
+    executed, intended = (load_demos(tmp_path / n) for n in ("executed.mcap", "intended.mcap"))
+    torch.testing.assert_close(intended["action"], executed["action"])
+    assert read_demo_metadata(tmp_path / "executed.mcap")["expert"]["noise"] == {
+        "theta": 0.3,
+        "sigma": [0.0, 0.0],
+    }
+
+    def executed_minus_command(config: str) -> float:  # aux at t + 1 holds the action of t
+        record_demos(
+            tmp_path / "x.mcap", config=config, labels="intended", overwrite=True, **options
+        )
+        demos = load_demos(tmp_path / "x.mcap")
+        return float((demos["aux"][1:, 2] - demos["action"][:-1, 1]).abs().mean())
+
+    default, loud = (
+        executed_minus_command(json.dumps(c)) for c in ({}, {"noise": {"sigma": [0.06, 0.24]}})
+    )
+    assert loud > 2 * default > 0.02  # three times the steering noise
+    for bad, match in (
+        ({"noise": {"sd": [0.1, 0.1]}}, "'noise' must be an object with keys 'theta'"),
+        ({"noise": {"sigma": 0.1}}, r"noise.sigma must be \[acc, steer\]"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            record_demos(tmp_path / "bad.mcap", config=json.dumps(bad), **options)
+
+
+def test_the_tasks_expert_noise_goes_to_the_recorder_only_when_set():
+    cfg = {
+        "n_envs": 1,
+        "horizon": 40,
+        "frame": {"width": 32, "height": 16},
+        "demos": {"path": "t.mcap"},
+    }
+    assert "noise" not in json.loads(TurnTask(cfg).recorder_config()["config"])  # old files match
+    noisy = TurnTask({**cfg, "expert_noise": OmegaConf.create({"sigma": [0.06, 0.24]})})
+    assert json.loads(noisy.recorder_config()["config"])["noise"] == {"sigma": [0.06, 0.24]}
+
+
 def test_ensure_demos_records_once_then_checks_the_config(tmp_path):
     cfg = {
         "n_envs": 1,

@@ -485,8 +485,9 @@ def make_evaluate_fn(
             return evaluate_policy(
                 cfg, policy=trainer.policy, posterior=trainer.posterior, expert=expert, task=task
             )
-        if cfg.latent.get("prior", "categorical") == "categorical" and int(cfg.latent.dim) < 2:
-            return {}  # one code: nothing for Q to recognise (evaluate_codes' rule)
+        categorical = cfg.latent.get("prior", "categorical") == "categorical"
+        if categorical and not evaluation.selects_codes(int(cfg.latent.dim)):
+            return {}  # one code: nothing for Q to recognise
         acc, _ = evaluation.posterior_accuracy(trainer.posterior, expert)
         return {"posterior_accuracy": acc}
 

@@ -61,7 +61,12 @@ from infogail_trl.evaluation.driving import (
     strip_frames,
     training_progress_figure,
 )
-from infogail_trl.evaluation.evaluate import CODE_SELECTION_METRICS, ModeMetrics, evaluate_codes
+from infogail_trl.evaluation.evaluate import (
+    CODE_SELECTION_METRICS,
+    ModeMetrics,
+    evaluate_codes,
+    selects_codes,
+)
 from infogail_trl.evaluation.feedback import action_input_correlation, input_response, mean_action
 from infogail_trl.evaluation.figures import (
     compare_figure,
@@ -125,6 +130,7 @@ __all__ = [
     "plot_trajectories",
     "posterior_accuracy",
     "rollout_codes",
+    "selects_codes",
     "save_figure",
     "split_by_demonstration",
     "split_demos",

@@ -17,7 +17,7 @@ from infogail_trl.evaluation.matching import CodePredictor, posterior_accuracy
 from infogail_trl.evaluation.rollouts import rollout_codes
 from infogail_trl.transforms.latent_code import LatentCode
 
-__all__ = ["CODE_SELECTION_METRICS", "ModeMetrics", "evaluate_codes"]
+__all__ = ["CODE_SELECTION_METRICS", "ModeMetrics", "evaluate_codes", "selects_codes"]
 
 #: The scores of how codes select modes. With a single code there is no choice to score (its
 #: posterior accuracy would be 1 and its "consistency" the share of rollouts that follow the one
@@ -28,6 +28,17 @@ CODE_SELECTION_METRICS = (
     "modes_reproduced",
     "code_consistency",
 )
+
+
+def selects_codes(num_codes: int) -> bool:
+    """Whether ``num_codes`` codes leave a choice to score (:data:`CODE_SELECTION_METRICS`).
+
+    Example:
+        >>> selects_codes(1), selects_codes(2)
+        (False, True)
+    """
+    return int(num_codes) >= 2
+
 
 #: ``mode_metrics(rollout [n_traj, T], code_index [n_traj], num_codes) -> dict``: a task's
 #: per-code scores of the rollouts; must hold ``modes_reproduced`` and ``code_consistency``.
@@ -100,7 +111,7 @@ def evaluate_codes(
         deterministic=deterministic,
     )
     code_index = td.get("code_index")[:, 0]
-    single = codes.shape[0] < 2
+    single = not selects_codes(codes.shape[0])
     metrics: dict[str, Any] = {"posterior_accuracy": None, "posterior_code_to_mode": None}
     if posterior is not None and not single:
         acc, mapping = posterior_accuracy(

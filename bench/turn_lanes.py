@@ -8,6 +8,12 @@ in the exit straight alone (y <= -radius), the lane changes from the curve on, t
 lateral offset in its lane over the arc steps, and the mean speed at steps 0, 40 and 80 (of the
 episodes still running). Crashed episodes are counted like the others.
 
+With ``--demos`` it also measures how visible the expert's lateral feedback is in the recorded
+steering: the least-squares slope (steering per m of lateral offset in the lane) and the
+correlation over the arc steps of all demonstrations pooled, and within each demonstration
+(each one's own means removed); and the sd of the demonstrations' mean offsets against the sd
+within them. A per-demonstration hidden bias spreads the pooled offsets and hides the slope.
+
     .venv/bin/python bench/turn_lanes.py --runs docs/results/cpu/runs/turn_infogail/seed1 \\
         --demos data/demos/turn_e40_h100_s0.mcap
 """
@@ -24,6 +30,7 @@ from infogail_trl.data import iter_episodes
 from infogail_trl.envs.driving import EGO_FIELDS, TurnEnv
 from infogail_trl.experts.driving import turn_lane
 
+_STEER = 1  # action = [acceleration, steering]
 _X, _Y, _LANE, _LATERAL, _SPEED = (
     EGO_FIELDS.index(k) for k in ("x", "y", "lane", "lateral", "speed")
 )
@@ -68,6 +75,38 @@ def lane_summary(
     }
 
 
+def _slope_and_correlation(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    x, y = x - x.mean(), y - y.mean()
+    return float((x * y).sum() / (x * x).sum()), float(np.corrcoef(x, y)[0, 1])
+
+
+def steering_feedback(episodes: Iterable[tuple[np.ndarray, np.ndarray]]) -> dict[str, object]:
+    """Steering against lateral offset over the arc steps of ``episodes`` (``(ego, action)``
+    pairs), pooled and within each episode, as the module docstring says."""
+    lateral, steer, lateral_within, steer_within, means = [], [], [], [], []
+    for ego, action in episodes:
+        in_arc = (ego[:, _X] >= CURVE_X) & (ego[:, _Y] > -RADIUS)
+        if in_arc.sum() < 2:
+            continue
+        x, y = ego[in_arc, _LATERAL], action[in_arc, _STEER]
+        lateral.append(x)
+        steer.append(y)
+        lateral_within.append(x - x.mean())
+        steer_within.append(y - y.mean())
+        means.append(x.mean())
+    pooled = _slope_and_correlation(np.concatenate(lateral), np.concatenate(steer))
+    within = _slope_and_correlation(np.concatenate(lateral_within), np.concatenate(steer_within))
+    return {
+        "demonstrations": len(means),
+        "steering per m lateral, pooled (slope, corr)": tuple(round(v, 3) for v in pooled),
+        "steering per m lateral, within demos (slope, corr)": tuple(round(v, 3) for v in within),
+        "lateral sd of demo means / within demos [m]": (
+            round(float(np.std(means)), 3),
+            round(float(np.concatenate(lateral_within).std()), 3),
+        ),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", nargs="*", default=[], help="turn run folders")
@@ -83,11 +122,15 @@ def main() -> None:
             rows = [ego[e, : int(length[e])] for e in picked]
             print(f"{run} code {code}: {lane_summary(rows, crashed[picked])}")
     if args.demos:
-        by_mode: dict[int, list[np.ndarray]] = {}
-        for episode in iter_episodes(args.demos, keys=["ego", "mode"]):
-            by_mode.setdefault(int(episode["mode"][0]), []).append(episode["ego"].numpy())
-        for mode, rows in sorted(by_mode.items()):
-            print(f"{args.demos} mode {mode}: {lane_summary(rows)}")
+        by_mode: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+        for episode in iter_episodes(args.demos, keys=["ego", "action", "mode"]):
+            pair = (episode["ego"].numpy(), episode["action"].numpy())
+            by_mode.setdefault(int(episode["mode"][0]), []).append(pair)
+        for mode, pairs in sorted(by_mode.items()):
+            print(f"{args.demos} mode {mode}: {lane_summary(ego for ego, _ in pairs)}")
+            print(f"{args.demos} mode {mode}: {steering_feedback(pairs)}")
+        every = [pair for pairs in by_mode.values() for pair in pairs]
+        print(f"{args.demos} all modes: {steering_feedback(every)}")
 
 
 if __name__ == "__main__":

@@ -39,6 +39,11 @@ _CONFIG = TurnEnv.default_config()
 CURVE_X, RADIUS = float(_CONFIG["straight"]), float(_CONFIG["radius"])
 
 
+def arc_steps(ego: np.ndarray) -> np.ndarray:
+    """The steps of ``ego`` ``[T, len(EGO_FIELDS)]`` in the arc (x >= curve start, y > -radius)."""
+    return (ego[:, _X] >= CURVE_X) & (ego[:, _Y] > -RADIUS)
+
+
 def lane_summary(
     episodes: Iterable[np.ndarray], crashed: Iterable[bool] | None = None
 ) -> dict[str, object]:
@@ -54,7 +59,7 @@ def lane_summary(
                 speeds[t].append(float(ego[t, _SPEED]))
         verdict[-1 if crash else turn_lane(ego, curve_x=CURVE_X)] += 1
         x, y, lane = ego[:, _X], ego[:, _Y], ego[:, _LANE]
-        in_arc = (x >= CURVE_X) & (y > -RADIUS)
+        in_arc = arc_steps(ego)
         for counts, part in ((arc, in_arc), (exit_, y <= -RADIUS)):
             held = turn_lane(ego[part], curve_x=-np.inf, min_steps=1)  # >= 90 % in one lane
             if held >= 0:
@@ -85,7 +90,7 @@ def steering_feedback(episodes: Iterable[tuple[np.ndarray, np.ndarray]]) -> dict
     pairs), pooled and within each episode, as the module docstring says."""
     lateral, steer, lateral_within, steer_within, means = [], [], [], [], []
     for ego, action in episodes:
-        in_arc = (ego[:, _X] >= CURVE_X) & (ego[:, _Y] > -RADIUS)
+        in_arc = arc_steps(ego)
         if in_arc.sum() < 2:
             continue
         x, y = ego[in_arc, _LATERAL], action[in_arc, _STEER]

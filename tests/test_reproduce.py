@@ -187,6 +187,28 @@ def test_results_only_writes_the_complete_runs_and_lists_the_missing(
     assert reproduce.main([*empty, "--data-root", str(data), "--results-only"]) == 2
 
 
+def test_the_page_command_keeps_the_progress_points_its_runs_were_staged_with(
+    reproduced, tmp_path, no_training
+):
+    """A run counts as done only with the stages it was planned with, so a page written with
+    other ``--progress-points`` must say so, or its own command would not find the runs."""
+    import shutil
+
+    out, data, _ = reproduced
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    argv = ["--profile", "quick", "--tasks", "pass", "--seeds", "0", "--out", str(copy)]
+    argv += ["--data-root", str(data), "--results-only"]
+    # 2 iterations at 3 points are the stages of 4 points: [0, 1, 2]; the runs are complete
+    assert reproduce.main([*argv, "--progress-points", "3"]) == 0
+    text = (copy / "results.md").read_text()
+    assert f"--out {copy} --progress-points 3 --results-only" in text
+    assert "planned runs are not trained yet" not in text
+    # at the default the option is left out of the command
+    assert reproduce.main(argv) == 0
+    assert f"--out {copy} --results-only" in (copy / "results.md").read_text()
+
+
 @pytest.fixture(scope="module")
 def reproduced_traffic(tmp_path_factory):
     """One quick reproduction of traffic's Table 2 (seed 0: every row), demos recorded."""

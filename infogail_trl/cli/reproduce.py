@@ -58,6 +58,7 @@ from infogail_trl.reproduce.log import START, log_progress
 from infogail_trl.reproduce.page import SECTIONS
 from infogail_trl.reproduce.plan import (
     ALGOS,
+    DEFAULT_PROGRESS_POINTS,
     PROFILES,
     ROWS,
     TABLE2_ROWS,
@@ -111,12 +112,26 @@ __all__ = [
 
 
 def _command(
-    profile: str, tasks: Sequence[str], seeds: Sequence[int], extra: Sequence[str], *, out: Path
+    profile: str,
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    extra: Sequence[str],
+    *,
+    out: Path,
+    points: int = DEFAULT_PROGRESS_POINTS,
 ) -> str:
+    """The command that rewrites the page: the options that changed the plan, then ``extra``.
+
+    Example:
+        >>> _command("cpu", ["turn"], [0], ["-x"], out=Path("o"), points=6)
+        'infogail-reproduce --profile cpu --tasks turn --seeds 0 --out o --progress-points 6 -x'
+    """
     words = ["infogail-reproduce", "--profile", profile, "--tasks", *tasks, "--seeds"]
     words += [str(s) for s in seeds]
     if out != Path("docs") / "results" / profile:
         words += ["--out", shlex.quote(str(out))]
+    if int(points) != DEFAULT_PROGRESS_POINTS:  # the stages a run must have to count as done
+        words += ["--progress-points", str(int(points))]
     return " ".join([*words, *extra])
 
 
@@ -131,7 +146,7 @@ def reproduce(
     force: bool = False,
     dry_run: bool = False,
     overrides: Sequence[str] = (),
-    points: int = 4,
+    points: int = DEFAULT_PROGRESS_POINTS,
     algos: Sequence[str] | None = None,
     train_only: bool = False,
     results_only: bool = False,
@@ -218,6 +233,7 @@ def reproduce(
         [int(s) for s in seeds],
         [*overrides, *(["--results-only"] * results_only)],
         out=out,
+        points=points,
     )
     options = TABLE1_OPTIONS.get(profile, {})
     cfg = runs[0].config
@@ -303,7 +319,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--progress-points",
         type=int,
-        default=4,
+        default=DEFAULT_PROGRESS_POINTS,
         help="InfoGAIL evaluation points, BC init and end included (1: the end only)",
     )
     parser.add_argument(

@@ -17,6 +17,7 @@ from infogail_trl.cli.train import CONFIG_DIR, RESUME_MUTABLE, config_difference
 
 __all__ = [
     "ALGOS",
+    "DEFAULT_PROGRESS_POINTS",
     "PROFILES",
     "ROWS",
     "TABLE2_ROWS",
@@ -129,6 +130,10 @@ def compose_run_config(
         )
 
 
+#: InfoGAIL's evaluation points by default (BC init, two between, the end): `--progress-points`
+DEFAULT_PROGRESS_POINTS = 4
+
+
 def progress_points(iterations: int, *, points: int) -> list[int]:
     """The iterations after which an InfoGAIL run is evaluated: 0 (its BC initialisation),
     evenly spaced ones and ``iterations`` (``points`` of them, fewer where they coincide);
@@ -235,7 +240,7 @@ def plan_runs(
     out: str | os.PathLike,
     data_root: str | os.PathLike,
     overrides: Sequence[str] = (),
-    points: int = 4,
+    points: int = DEFAULT_PROGRESS_POINTS,
     algos: Sequence[str] | None = None,
 ) -> list[PlannedRun]:
     """Every run of the reproduction, task by task, seed by seed, row by row of its

@@ -299,6 +299,11 @@ class InfoGAILTrainer:
         self.rollout_metrics = rollout_metrics
         self.iteration = 0
         self.frames = 0
+        #: ``time.perf_counter()`` the run's clock counts from (this construction, unless the
+        #: caller sets an earlier start, e.g. before loading demos)
+        self.clock_start = time.perf_counter()
+        #: wall seconds of the run before this process, carried by a resumed checkpoint
+        self.wall_time_carried_s = 0.0
         #: wall seconds of each step of the last iteration (collect, critic, posterior, ...)
         self.step_times: dict[str, float] = {}
         self._closed = False
@@ -745,6 +750,13 @@ class InfoGAILTrainer:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    @property
+    def wall_time_s(self) -> float:
+        """Wall seconds of the run so far: those carried from a resumed checkpoint plus this
+        process's since :attr:`clock_start` (time spent after the last checkpoint of a killed
+        start is not counted: it was redone)."""
+        return self.wall_time_carried_s + time.perf_counter() - self.clock_start
+
     def _log(self, stats: dict[str, float]) -> None:
         if self.logger is None:
             return
@@ -758,6 +770,7 @@ class InfoGAILTrainer:
         state = {
             "iteration": self.iteration,
             "frames": self.frames,
+            "wall_time_s": self.wall_time_s,
             "history": self.history,
             "config": asdict(self.config),
             "policy": self.policy.state_dict(),
@@ -783,6 +796,7 @@ class InfoGAILTrainer:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.iteration = int(state["iteration"])
         self.frames = int(state["frames"])
+        self.wall_time_carried_s = float(state.get("wall_time_s", 0.0))  # older: not kept
         self.history = list(state["history"])
         self.policy.load_state_dict(state["policy"])
         self.value.load_state_dict(state["value"])

@@ -184,7 +184,7 @@ def test_resume_as_written_continues_in_its_folder(runs, tmp_path):
     """`infogail-train experiment=circles resume=.../checkpoint.pt`: same folder, logs appended."""
     run = tmp_path / "outputs" / "circles_infogail" / "seed0_first"
     cfg = compose_cfg("circles", runs["circles"].parent)
-    run_training(cfg, run)  # 2 iterations, checkpoint at each
+    first = run_training(cfg, run)  # 2 iterations, checkpoint at each
     reward_csv = run / "logs" / "scalars" / "reward.csv"
     assert _steps(reward_csv) == [1, 2]
     # a row logged after the last checkpoint (a killed run) is dropped on resume
@@ -210,7 +210,12 @@ def test_resume_as_written_continues_in_its_folder(runs, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     after = sorted(p.name for p in (tmp_path / "outputs" / "circles_infogail").iterdir())
     assert after == before == ["seed0_first"], "a resumed run must not open a new folder"
-    assert json.loads((run / "metrics.json").read_text())["iterations"] == 4
+    resumed = json.loads((run / "metrics.json").read_text())
+    assert resumed["iterations"] == 4
+    # the run's wall time: the first start's (carried by its checkpoint) and the resumed one's
+    carried = resumed["train_wall_time_carried_s"]
+    assert 0 < carried <= first["train_wall_time_s"] + 0.01
+    assert resumed["train_wall_time_s"] > carried
     assert _steps(reward_csv) == [1, 2, 3, 4]
     assert "iterations: 4" in (run / "config.yaml").read_text()
 

@@ -55,15 +55,19 @@ def test_runs_and_demos_are_written(reproduced):
         assert metrics["algo"] == algo and metrics["seed"] == 0
         assert metrics["iterations"] == (0 if algo == "bc" else 2)
     # InfoGAIL was trained in stages (BC init, iteration 1, 2: the default 4 points of 2
-    # iterations), each resuming the last, evaluated after each; its wall time sums the stages'
+    # iterations), each resuming the last, evaluated after each; its wall time is the run's
+    # (each stage's checkpoint carries the time so far), the sum of the stages' own
     info = out / "runs" / "pass_infogail" / "seed0"
     metrics = json.loads((info / "metrics.json").read_text())
     assert metrics["progress_stages"] == [0, 1, 2]
     stages = [json.loads((info / "progress" / f"iter_{k}.json").read_text()) for k in (0, 1, 2)]
     assert [s["iterations"] for s in stages] == [0, 1, 2]
+    assert [s["train_wall_time_carried_s"] > 0 for s in stages] == [False, True, True]
+    assert metrics["train_wall_time_s"] == pytest.approx(stages[-1]["train_wall_time_s"], abs=0.02)
     assert metrics["train_wall_time_s"] == pytest.approx(
-        sum(s["train_wall_time_s"] for s in stages), abs=0.02
+        sum(metrics["train_wall_time_stages_s"]), abs=0.02
     )
+    assert min(metrics["train_wall_time_stages_s"]) > 0
     assert (out / "table1" / "pass_seed0.json").is_file()
 
 

@@ -221,6 +221,7 @@ def _run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         expert=expert_with_modes,
         heldout=heldout,
     )
+    trainer.clock_start = t0  # the run's time includes building the task and its demos
     with trainer:
         expert = trainer.expert_data
         if checkpoint is not None:
@@ -232,7 +233,7 @@ def _run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         if cfg.algo.get("adversarial", True):
             trainer.train()
         trainer.save_checkpoint(run_dir / "checkpoint.pt")
-    train_time = time.perf_counter() - t0
+        train_time, carried = trainer.wall_time_s, trainer.wall_time_carried_s
 
     metrics = evaluate_policy(
         cfg,
@@ -251,6 +252,7 @@ def _run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             "iterations": trainer.iteration,
             "env_frames": trainer.frames,
             "train_wall_time_s": round(train_time, 2),
+            "train_wall_time_carried_s": round(carried, 2),
             "expert_pairs": int(expert.shape[0]),
             "heldout_pairs": int(heldout.shape[0]) if heldout is not expert_with_modes else 0,
         }

@@ -7,6 +7,7 @@ import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from filelock import FileLock, Timeout
@@ -47,7 +48,8 @@ def ensure_run(run: PlannedRun, *, force: bool = False) -> bool:
     (:attr:`PlannedRun.stages`) is a :func:`~infogail_trl.cli.train.run_training` to that many
     iterations, resuming the previous stage's checkpoint; a staged run's evaluation after each
     stage is kept as ``progress/iter_<k>.pt`` (trajectories) and ``.json`` (metrics), and its
-    ``metrics.json`` reports the stages' summed ``train_wall_time_s``. ``reproduce.json`` in
+    ``metrics.json`` reports the run's ``train_wall_time_s``, the sum of the stages' own
+    (``train_wall_time_stages_s``). ``reproduce.json`` in
     the folder records the wall time of what this call ran (training and evaluations).
     """
     if not force:
@@ -158,7 +160,7 @@ def _sum_stage_times(run: PlannedRun) -> None:
 
     stages = [read_json(run.run_dir / "progress" / f"iter_{k}.json") for k in run.stages]
     metrics = dict(run.metrics or {})
-    metrics["train_wall_time_stages_s"] = [float(s["train_wall_time_s"]) for s in stages]
+    metrics["train_wall_time_stages_s"] = _stage_times(stages)
     metrics["train_wall_time_s"] = round(sum(metrics["train_wall_time_stages_s"]), 2)
     metrics["progress_stages"] = list(run.stages)
     evaluation.write_report(
@@ -168,3 +170,28 @@ def _sum_stage_times(run: PlannedRun) -> None:
         figures=sorted((run.run_dir / "figures").glob("*.png")),
         title=str(run.config.name),
     )
+
+
+def _stage_times(stages: list[dict[str, Any]]) -> list[float]:
+    """Each stage's own wall seconds, from the stages' metrics in training order.
+
+    A stage resumed from a checkpoint that carried the run's time reports the run's time so
+    far (``train_wall_time_carried_s`` > 0), so its own is the difference from the stage
+    before; one from a checkpoint that carried none (written before checkpoints kept it, or
+    the first stage) reports only its own.
+
+    >>> _stage_times([{"train_wall_time_s": 5.0}, {"train_wall_time_s": 7.0}])  # older files
+    [5.0, 7.0]
+    >>> _stage_times([
+    ...     {"train_wall_time_s": 5.0, "train_wall_time_carried_s": 0.0},
+    ...     {"train_wall_time_s": 12.0, "train_wall_time_carried_s": 5.0},
+    ... ])
+    [5.0, 7.0]
+    """
+    times, before = [], 0.0
+    for stage in stages:
+        total = float(stage["train_wall_time_s"])
+        carried = float(stage.get("train_wall_time_carried_s", 0.0))
+        times.append(round(total - before if carried > 0 else total, 2))
+        before = total
+    return times

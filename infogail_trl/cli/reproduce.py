@@ -292,7 +292,9 @@ def reproduce(
         f"({t_runs:.0f} s), the rest is tables and figures. A run's train wall time is that of "
         "`run_training` up to its evaluation (the first run of a task includes recording its "
         "demonstrations; a staged InfoGAIL run's is the sum of its stages', each rebuilding its "
-        "trainer); the next column adds the evaluations, for the runs this command trained.",
+        "trainer; a run resumed after a stop adds the time its checkpoint carried, where the "
+        "checkpoint keeps it: those written before 2026-12-25 do not); the next column adds the "
+        "evaluations, for the runs this command trained.",
         "",
     ]
     path = atomic_write_text(out / "results.md", "\n".join(lines))

@@ -68,6 +68,10 @@ def test_runs_and_demos_are_written(reproduced):
         sum(metrics["train_wall_time_stages_s"]), abs=0.02
     )
     assert min(metrics["train_wall_time_stages_s"]) > 0
+    # reproduce.json: the calls' wall time (training and evaluations) holds the training time
+    timing = json.loads((info / "reproduce.json").read_text())
+    assert timing["train_s"] == pytest.approx(metrics["train_wall_time_s"], abs=0.02)
+    assert timing["wall_s"] >= timing["train_s"] > 0
     assert (out / "table1" / "pass_seed0.json").is_file()
 
 

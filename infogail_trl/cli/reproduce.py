@@ -294,7 +294,8 @@ def reproduce(
         "demonstrations; a staged InfoGAIL run's is the sum of its stages', each rebuilding its "
         "trainer; a run resumed after a stop adds the time its checkpoint carried, where the "
         "checkpoint keeps it: those written before 2026-12-25 do not); the next column adds the "
-        "evaluations, for the runs this command trained.",
+        "evaluations, for the runs this command trained (that carried time included, from "
+        "2026-12-25 on).",
         "",
     ]
     path = atomic_write_text(out / "results.md", "\n".join(lines))

@@ -49,8 +49,9 @@ def ensure_run(run: PlannedRun, *, force: bool = False) -> bool:
     iterations, resuming the previous stage's checkpoint; a staged run's evaluation after each
     stage is kept as ``progress/iter_<k>.pt`` (trajectories) and ``.json`` (metrics), and its
     ``metrics.json`` reports the run's ``train_wall_time_s``, the sum of the stages' own
-    (``train_wall_time_stages_s``). ``reproduce.json`` in
-    the folder records the wall time of what this call ran (training and evaluations).
+    (``train_wall_time_stages_s``). ``reproduce.json`` in the folder records the wall time
+    of the calls that trained it (training and evaluations; ``wall_s``), with the training
+    time a checkpoint carried from a call stopped before it finished (:func:`_add_call`).
     """
     if not force:
         run.check_config()
@@ -143,8 +144,7 @@ def _train_stages(run: PlannedRun) -> bool:
         t0, trained = time.perf_counter(), True
         with torch_threads(int(run.config.get("threads", 1))):
             metrics = run_training(stage_config(run, stage, resume), run.run_dir)
-        timing["wall_s"] = round(float(timing["wall_s"]) + time.perf_counter() - t0, 2)
-        write_json(run.run_dir / MANIFEST, timing)
+        write_json(run.run_dir / MANIFEST, _add_call(timing, metrics, time.perf_counter() - t0))
         if staged:
             progress.mkdir(exist_ok=True)
             shutil.copyfile(run.run_dir / "eval_trajectories.pt", progress / f"iter_{stage}.pt")
@@ -170,6 +170,33 @@ def _sum_stage_times(run: PlannedRun) -> None:
         figures=sorted((run.run_dir / "figures").glob("*.png")),
         title=str(run.config.name),
     )
+
+
+def _add_call(timing: dict[str, Any], metrics: dict[str, Any], seconds: float) -> dict[str, Any]:
+    """``timing`` (a run's ``reproduce.json``) after a training call of ``seconds`` that wrote
+    ``metrics``: its wall time added, and the training time a checkpoint carried that no
+    finished call counted (a call stopped after its last checkpoint, then resumed).
+
+    ``train_s`` is the run's training time that ``wall_s`` already holds (older files without
+    it: taken as ``wall_s``, of finished calls only).
+
+    >>> _add_call({"wall_s": 0.0}, {"train_wall_time_s": 9.0}, 10.0)  # a first call
+    {'wall_s': 10.0, 'train_s': 9.0}
+    >>> _add_call({"wall_s": 0.0},  # resumed after a stop: 30 s came from the checkpoint
+    ...           {"train_wall_time_s": 39.0, "train_wall_time_carried_s": 30.0}, 10.0)
+    {'wall_s': 40.0, 'train_s': 39.0}
+    >>> _add_call({"wall_s": 10.0, "train_s": 9.0},  # the next stage of a staged run
+    ...           {"train_wall_time_s": 18.0, "train_wall_time_carried_s": 9.0}, 10.0)
+    {'wall_s': 20.0, 'train_s': 18.0}
+    """
+    wall = float(timing.get("wall_s", 0.0))
+    counted = float(timing.get("train_s", wall))
+    uncounted = max(0.0, float(metrics.get("train_wall_time_carried_s", 0.0)) - counted)
+    return {
+        **timing,
+        "wall_s": round(wall + seconds + uncounted, 2),
+        "train_s": round(float(metrics.get("train_wall_time_s", 0.0)), 2),
+    }
 
 
 def _stage_times(stages: list[dict[str, Any]]) -> list[float]:

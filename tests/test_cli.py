@@ -131,6 +131,17 @@ def test_eval_feedback_table(runs, capsys):
     assert "no key 'aux'" in capsys.readouterr().err
 
 
+def test_eval_fit_table(runs, capsys):
+    """BC on circles fits its demonstrations' steering better than chance (R^2 > 0)."""
+    run = str(runs["circles_bc"])
+    assert evaluate.main(["--fit", run]) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith(f"| {run} |")]
+    assert [r.split(" | ")[1] for r in rows] == ["train"]  # circles holds no pairs out
+    cells = rows[0].strip(" |").split(" | ")
+    assert int(cells[2]) > 0 and len(cells) == 3 + 2 * 2
+    assert max(float(cells[4]), float(cells[6])) > 0.0
+
+
 def test_eval_of_a_missing_run_fails_cleanly(tmp_path, capsys):
     assert evaluate.main([str(tmp_path / "nope")]) == 2
     assert "not a run folder" in capsys.readouterr().err

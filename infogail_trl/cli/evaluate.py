@@ -4,6 +4,7 @@ infogail-eval RUN_DIR                       # metrics.json + report.md + figures
 infogail-eval --compare BC_RUN GAIL_RUN INFOGAIL_RUN --out figure2.png
 infogail-eval --table RUN [RUN ...]         # a markdown table of the runs' metrics.json
 infogail-eval --feedback aux:0:0.1667 RUN   # does the action follow aux[0] (speed / 30) +-5 m/s?
+infogail-eval --fit RUN [RUN ...]           # the mean action's bias and R^2 on the demos
 """
 
 from __future__ import annotations
@@ -17,7 +18,14 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-__all__ = ["evaluate_run", "compare_runs", "metrics_table", "feedback_table", "main"]
+__all__ = [
+    "evaluate_run",
+    "compare_runs",
+    "metrics_table",
+    "feedback_table",
+    "fit_table",
+    "main",
+]
 
 #: Columns of ``--table``; a task's ``summary_metrics`` go after the first three.
 TABLE_COLUMNS = (
@@ -184,6 +192,39 @@ def feedback_table(
     return "\n".join(lines)
 
 
+def fit_table(run_dirs: Sequence[str | Path]) -> str:
+    """A markdown table: per run and split of its demonstrations (``train``, what it imitated;
+    ``heldout``, where it held some out), how well its mean action, averaged over the one-hot
+    codes,
+    fits the demonstrations' actions: the mean error (a bias) and R^2 of each action dimension
+    (:func:`~infogail_trl.evaluation.feedback.action_fit`).
+    """
+    from infogail_trl.evaluation.feedback import action_fit, code_averaged_action
+    from infogail_trl.experiment import load_run
+
+    lines: list[str] = []
+    for run_dir in run_dirs:
+        run = load_run(run_dir)
+        train, heldout = run.task.split_demos(run.expert("all").reshape(-1))
+        splits = {"train": train} if heldout is train else {"train": train, "heldout": heldout}
+        for split, demos in splits.items():
+            codes = torch.stack([run.latent.one_hot(i) for i in range(run.latent.dim)])
+            mean = code_averaged_action(run.policy, demos, code_key=run.latent.out_key, codes=codes)
+            fit = action_fit(mean, demos.get("action"))
+            if not lines:
+                dims = range(len(fit["r2"]))
+                lines += [
+                    "| run | split | pairs | "
+                    + " | ".join(f"action[{i}] mean error | action[{i}] R^2" for i in dims)
+                    + " |",
+                    "|---|---|---|" + "---|---|" * len(fit["r2"]),
+                ]
+            pairs = zip(fit["mean_error"], fit["r2"], strict=True)
+            cells = [f"{e:+.4f} | {r:.3f}" for e, r in pairs]
+            lines.append(f"| {run_dir} | {split} | {demos.shape[0]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def _feedback_spec(text: str) -> tuple[str, int, float, int]:
     """``KEY:INDEX:SHIFT[:ACTION]`` of ``--feedback``."""
     parts = text.split(":")
@@ -210,6 +251,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="KEY:INDEX:SHIFT[:ACTION]",
         help="print whether the demos' and the policy's action follow one input (feedback_table)",
     )
+    parser.add_argument(
+        "--fit", action="store_true", help="print the mean action's fit to the demos (fit_table)"
+    )
     parser.add_argument("--out", default="figure2.png", help="output PNG of --compare")
     parser.add_argument("--episodes-per-code", type=int, default=None)
     parser.add_argument("--seed", type=int, default=None)
@@ -221,6 +265,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.feedback:
             key, index, shift, action = args.feedback
             print(feedback_table(args.runs, key=key, index=index, shift=shift, action_index=action))
+        elif args.fit:
+            print(fit_table(args.runs))
         elif args.compare:
             print(compare_runs(args.runs, args.out))
         else:

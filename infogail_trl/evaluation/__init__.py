@@ -23,7 +23,8 @@ matching, as the paper's Table 1 does. One job per module:
   curves (:func:`read_scalar_curve`, :func:`learning_curves_figure`).
 - :mod:`~infogail_trl.evaluation.feedback`: does a policy respond to an input
   (:func:`input_response`, e.g. its acceleration to its speed; :func:`mean_action`) and do the
-  demonstrations show that feedback (:func:`action_input_correlation`, within episodes).
+  demonstrations show that feedback (:func:`action_input_correlation`, within episodes); how
+  well the mean action fits the demonstrations' (:func:`action_fit`, :func:`code_averaged_action`).
 - :mod:`~infogail_trl.evaluation.report`: :func:`write_report` (``report.md``,
   ``metrics.json``).
 - :mod:`~infogail_trl.evaluation.circles`: the circles task's metrics (:func:`fit_circle`,
@@ -67,7 +68,13 @@ from infogail_trl.evaluation.evaluate import (
     evaluate_codes,
     selects_codes,
 )
-from infogail_trl.evaluation.feedback import action_input_correlation, input_response, mean_action
+from infogail_trl.evaluation.feedback import (
+    action_fit,
+    action_input_correlation,
+    code_averaged_action,
+    input_response,
+    mean_action,
+)
 from infogail_trl.evaluation.figures import (
     compare_figure,
     new_figure,
@@ -138,7 +145,9 @@ __all__ = [
     "trajectory_positions",
     "write_report",
     # feedback diagnostics
+    "action_fit",
     "action_input_correlation",
+    "code_averaged_action",
     "input_response",
     "mean_action",
     # driving figures

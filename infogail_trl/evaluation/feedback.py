@@ -10,6 +10,9 @@ whether that is the case:
   every state is shifted (e.g. the speed in ``aux`` by +5 m/s); no env, no rollout.
 - :func:`action_input_correlation`: the correlation, in a dataset, between one action dimension
   and one input (the demonstrations' own feedback), optionally within groups (per episode).
+- :func:`action_fit`: how well the mean action fits the demonstrations' (mean error, R^2 per
+  action dimension), e.g. of a cloned policy on its training and held-out pairs, from
+  :func:`code_averaged_action`.
 """
 
 from __future__ import annotations
@@ -22,7 +25,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, set_interaction_type
 from torchrl.envs.utils import ExplorationType
 
-__all__ = ["action_input_correlation", "input_response", "mean_action"]
+__all__ = [
+    "action_fit",
+    "action_input_correlation",
+    "code_averaged_action",
+    "input_response",
+    "mean_action",
+]
 
 
 def _column(data: TensorDictBase, key: str, index: int) -> torch.Tensor:
@@ -124,3 +133,66 @@ def action_input_correlation(
             "constant (after removing group means): no correlation is defined"
         )
     return round(float(np.corrcoef(actions, inputs)[0, 1]), 6)
+
+
+def code_averaged_action(
+    policy: TensorDictModuleBase,
+    states: TensorDictBase,
+    *,
+    code_key: str,
+    codes: torch.Tensor,
+    batch_size: int = 1000,
+    action_key: str = "action",
+) -> torch.Tensor:
+    """The policy's mean action on each of ``states``, averaged over the rows of ``codes``
+    (each set at ``code_key`` in turn; e.g. ``torch.eye(k)`` for a one-hot code), computed
+    ``batch_size`` states at a time. ``states`` is left unchanged.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> policy = TensorDictModule(lambda o, c: o + c[..., :1], ["obs", "code"], ["action"])
+        >>> states = TensorDict({"obs": torch.zeros(3, 1)}, [3])
+        >>> code_averaged_action(policy, states, code_key="code", codes=torch.eye(2)).tolist()
+        [[0.5], [0.5], [0.5]]
+    """
+    if codes.ndim != 2 or codes.shape[0] == 0:
+        raise ValueError(
+            f"codes: expected a [num_codes, code_dim] tensor, got {tuple(codes.shape)}"
+        )
+    total = None
+    for code in codes:
+        parts = []
+        for start in range(0, states.shape[0], batch_size):
+            chunk = states[start : start + batch_size].exclude(action_key).clone()
+            chunk.set(code_key, code.expand(chunk.shape[0], -1).clone())
+            parts.append(mean_action(policy, chunk, action_key=action_key))
+        action = torch.cat(parts)
+        total = action if total is None else total + action
+    return total / codes.shape[0]
+
+
+def action_fit(predicted: torch.Tensor, target: torch.Tensor) -> dict[str, list[float]]:
+    """Per action dimension: ``mean_error`` (mean of ``predicted - target``; a bias) and ``r2``
+    (1 - mean squared error / the target's variance; NaN where the target is constant) over
+    the leading dimension.
+
+    Example:
+        >>> import torch
+        >>> target = torch.tensor([[0.0, 1.0], [1.0, 1.0], [2.0, 3.0]])
+        >>> action_fit(target + torch.tensor([0.5, 0.0]), target)
+        {'mean_error': [0.5, 0.0], 'r2': [0.625, 1.0]}
+    """
+    if predicted.shape != target.shape or target.ndim != 2:
+        raise ValueError(
+            f"action_fit: predicted {tuple(predicted.shape)} and target {tuple(target.shape)}: "
+            "expected two [pairs, action_dim] tensors of the same shape"
+        )
+    error = (predicted - target).double()
+    variance = target.double().var(0, unbiased=False)
+    r2 = torch.where(variance > 0, 1.0 - error.pow(2).mean(0) / variance, float("nan"))
+    return {
+        "mean_error": [round(float(v), 6) for v in error.mean(0)],
+        "r2": [round(float(v), 6) for v in r2],
+    }

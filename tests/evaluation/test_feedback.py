@@ -7,7 +7,12 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from infogail_trl.evaluation.feedback import action_input_correlation, input_response
+from infogail_trl.evaluation.feedback import (
+    action_fit,
+    action_input_correlation,
+    code_averaged_action,
+    input_response,
+)
 
 
 def _actor(gain: float) -> ProbabilisticActor:
@@ -54,3 +59,24 @@ def test_errors_name_the_key_and_the_index():
         input_response(_actor(1.0), data, key="aux", index=5, shifts=[1.0])
     with pytest.raises(ValueError, match="constant"):
         action_input_correlation(data, key="aux", index=0)
+
+
+def test_action_fit_finds_a_bias_and_scores_the_fit():
+    states = TensorDict({"aux": 0.3 * torch.randn(500, 3)}, [500])
+    target = torch.stack([torch.tanh(-1.0 * states["aux"][:, 0]), torch.zeros(500)], -1)
+    target[:, 1] += 0.05 * torch.randn(500)
+    codes = torch.eye(2)  # the actor ignores its code: the average is its mean action
+    mean = code_averaged_action(_actor(-1.0), states, code_key="code", codes=codes, batch_size=64)
+    fit = action_fit(mean, target)
+    assert fit["r2"][0] > 0.999 and abs(fit["mean_error"][0]) < 1e-6
+    assert fit["r2"][1] < 0.01  # it predicts 0 for noise: no better than the mean
+    biased = action_fit(mean + torch.tensor([-0.1, 0.0]), target)
+    assert biased["mean_error"][0] == pytest.approx(-0.1, abs=1e-6) and biased["r2"][0] < 0.9
+    assert "code" not in states.keys()  # the caller's states are left as they were
+
+
+def test_action_fit_errors_name_the_shapes():
+    with pytest.raises(ValueError, match=r"\(3, 2\) and target \(3, 1\)"):
+        action_fit(torch.zeros(3, 2), torch.zeros(3, 1))
+    with pytest.raises(ValueError, match="num_codes"):
+        code_averaged_action(_actor(1.0), TensorDict({}, [0]), code_key="c", codes=torch.eye(2)[0])

@@ -132,7 +132,7 @@ def test_eval_feedback_table(runs, capsys):
 
 
 def test_eval_fit_table(runs, capsys):
-    """BC on circles fits its demonstrations' steering better than chance (R^2 > 0)."""
+    """BC on circles fits its demonstrations' actions better than their mean does (R^2 > 0)."""
     run = str(runs["circles_bc"])
     assert evaluate.main(["--fit", run]) == 0
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith(f"| {run} |")]

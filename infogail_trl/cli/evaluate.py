@@ -195,9 +195,8 @@ def feedback_table(
 def fit_table(run_dirs: Sequence[str | Path]) -> str:
     """A markdown table: per run and split of its demonstrations (``train``, what it imitated;
     ``heldout``, where it held some out), how well its mean action, averaged over the one-hot
-    codes,
-    fits the demonstrations' actions: the mean error (a bias) and R^2 of each action dimension
-    (:func:`~infogail_trl.evaluation.feedback.action_fit`).
+    codes, fits the demonstrations' actions: the mean error (a bias) and R^2 of each action
+    dimension (:func:`~infogail_trl.evaluation.feedback.action_fit`).
     """
     from infogail_trl.evaluation.feedback import action_fit, code_averaged_action
     from infogail_trl.experiment import load_run

@@ -62,9 +62,10 @@ def test_errors_name_the_key_and_the_index():
 
 
 def test_action_fit_finds_a_bias_and_scores_the_fit():
-    states = TensorDict({"aux": 0.3 * torch.randn(500, 3)}, [500])
+    gen = torch.Generator().manual_seed(0)
+    states = TensorDict({"aux": 0.3 * torch.randn(500, 3, generator=gen)}, [500])
     target = torch.stack([torch.tanh(-1.0 * states["aux"][:, 0]), torch.zeros(500)], -1)
-    target[:, 1] += 0.05 * torch.randn(500)
+    target[:, 1] += 0.05 * torch.randn(500, generator=gen)
     codes = torch.eye(2)  # the actor ignores its code: the average is its mean action
     mean = code_averaged_action(_actor(-1.0), states, code_key="code", codes=codes, batch_size=64)
     fit = action_fit(mean, target)

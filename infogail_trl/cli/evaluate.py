@@ -206,8 +206,8 @@ def fit_table(run_dirs: Sequence[str | Path]) -> str:
         run = load_run(run_dir)
         train, heldout = run.task.split_demos(run.expert("all").reshape(-1))
         splits = {"train": train} if heldout is train else {"train": train, "heldout": heldout}
+        codes = torch.stack([run.latent.one_hot(i) for i in range(run.latent.dim)])
         for split, demos in splits.items():
-            codes = torch.stack([run.latent.one_hot(i) for i in range(run.latent.dim)])
             mean = code_averaged_action(run.policy, demos, code_key=run.latent.out_key, codes=codes)
             fit = action_fit(mean, demos.get("action"))
             if not lines:

@@ -161,16 +161,15 @@ def code_averaged_action(
         raise ValueError(
             f"codes: expected a [num_codes, code_dim] tensor, got {tuple(codes.shape)}"
         )
-    total = None
-    for code in codes:
-        parts = []
-        for start in range(0, states.shape[0], batch_size):
-            chunk = states[start : start + batch_size].exclude(action_key).clone()
-            chunk.set(code_key, code.expand(chunk.shape[0], -1).clone())
-            parts.append(mean_action(policy, chunk, action_key=action_key))
-        action = torch.cat(parts)
-        total = action if total is None else total + action
-    return total / codes.shape[0]
+    parts = []
+    for start in range(0, states.shape[0], batch_size):
+        chunk = states[start : start + batch_size].exclude(action_key)  # a new (shallow) tensordict
+        per_code = []
+        for code in codes:
+            chunk.set(code_key, code.expand(chunk.shape[0], -1))
+            per_code.append(mean_action(policy, chunk, action_key=action_key))
+        parts.append(torch.stack(per_code).mean(0))
+    return torch.cat(parts)
 
 
 def action_fit(predicted: torch.Tensor, target: torch.Tensor) -> dict[str, list[float]]:

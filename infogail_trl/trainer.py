@@ -30,6 +30,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -785,6 +787,7 @@ class InfoGAILTrainer:
                 "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
                 "latent": self.latent.generator.get_state(),
                 "env": _env_generators_state(self._stepped_env()),
+                "env_numpy": [g.bit_generator.state for g in _gym_generators(self._stepped_env())],
             },
         }
         if self.ppo_loss is None:
@@ -826,6 +829,7 @@ class InfoGAILTrainer:
                 torch.cuda.set_rng_state(cuda_state, index)
         self.latent.generator.set_state(state["rng"]["latent"])
         _set_env_generators_state(self._stepped_env(), state["rng"]["env"])
+        _set_gym_generators_state(self._stepped_env(), state["rng"].get("env_numpy"))
         self.collector.update_policy_weights_()
 
     def _stepped_env(self) -> EnvBase:
@@ -889,3 +893,34 @@ def _env_generators_state(env: EnvBase) -> list[torch.Tensor]:
 def _set_env_generators_state(env: EnvBase, states: list[torch.Tensor]) -> None:
     for g, s in zip(_env_generators(env), states, strict=False):
         g.set_state(s)
+
+
+def _gym_generators(env: EnvBase) -> list[np.random.Generator]:
+    """The numpy generators of a gymnasium-backed base env, one per (sub-)env of a
+    ``SyncVectorEnv``: what draws each episode's scenario at reset (highway-env draws all of
+    its randomness from the env's ``np_random``). Empty for other envs."""
+    base = env
+    while hasattr(base, "base_env"):
+        base = base.base_env
+    gym_env = getattr(base, "_env", None)
+    if isinstance(gym_env, gymnasium.vector.SyncVectorEnv):
+        return [e.unwrapped.np_random for e in gym_env.envs]
+    if isinstance(gym_env, gymnasium.Env):
+        return [gym_env.unwrapped.np_random]
+    return []
+
+
+def _set_gym_generators_state(env: EnvBase, states: list[dict] | None) -> None:
+    generators = _gym_generators(env)
+    if not generators:
+        return
+    if states is None or len(states) != len(generators):
+        logger.warning(
+            "InfoGAILTrainer: the checkpoint holds the RNG states of %s gymnasium envs, the "
+            "env has %d: the resume draws other episodes than an uninterrupted run would",
+            "no" if states is None else len(states),
+            len(generators),
+        )
+        return
+    for g, s in zip(generators, states, strict=True):
+        g.bit_generator.state = s

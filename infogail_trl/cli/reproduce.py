@@ -252,10 +252,11 @@ def reproduce(
         "Each run is `infogail-train experiment=<task>[_<row>] "
         f"profile={profile} seed=<s>` (listed in the wall-time table); InfoGAIL's is trained in "
         "stages, each resuming the previous stage's checkpoint after its evaluation, for the "
-        "training-progress figure. The checkpoint does not hold the highway-env envs' random "
-        "state, so after a resume in mid-training a staged run draws other scenarios than one "
-        "uninterrupted `infogail-train` run: same config and algorithm, not the same numbers "
-        "(with `--progress-points 2`, BC init and end, its one resume precedes any iteration).",
+        "training-progress figure. The checkpoint holds the highway-env envs' generators, so a "
+        "resumed stage collects the scenarios an uninterrupted `infogail-train` run collects; "
+        "checkpoints written before 2026-12-25 did not, and a run resumed from one draws other "
+        "scenarios after the resume: same config and algorithm, not the same numbers (with "
+        "`--progress-points 2`, BC init and end, its one resume precedes any iteration).",
         "",
         f"Settings of profile `{profile}` by task (configs/profile/{profile}.yaml after the "
         "task's experiment preset; a task's own cuts, if any, in "

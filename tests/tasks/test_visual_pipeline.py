@@ -242,6 +242,52 @@ def test_the_visual_presets_build(name):
     assert "state_value" in nets.value(td.clone()).keys()
 
 
+def _quick_pass_trainer(demos: Path, run_dir: Path):
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(
+            "config",
+            overrides=[
+                "experiment=pass",
+                "profile=quick",
+                f"data_root={run_dir.parent}",
+                f"env.demos.path={demos}",
+                "env.demos.episodes_per_mode=5",
+                "env.horizon=8",
+                "env.features.batch_size=4",
+                "trainer.checkpoint_every=1",
+            ],
+        )
+    return experiment.build_trainer(cfg, evaluate=False, run_dir=run_dir)
+
+
+def test_a_resumed_driving_run_draws_the_scenarios_of_an_uninterrupted_one(
+    pass_demos, tmp_path, caplog
+):
+    """highway-env draws each episode's scenario from its envs' numpy generators: the checkpoint
+    holds them, so a resume collects what an uninterrupted run collects, frames included."""
+    straight = _quick_pass_trainer(pass_demos, tmp_path / "a")
+    straight.pretrain_bc()
+    straight.train_iteration()
+    ckpt = tmp_path / "iteration1.pt"
+    (tmp_path / "a" / "checkpoint.pt").rename(ckpt)
+    assert len(torch.load(ckpt, weights_only=False)["rng"]["env_numpy"]) == 2  # 2 envs
+    expected = straight.collect()
+
+    resumed = _quick_pass_trainer(pass_demos, tmp_path / "b")
+    resumed.train_iteration()
+    resumed.collect()  # its envs' generators two batches on: the checkpoint must set them back
+    resumed.load_checkpoint(ckpt)
+    got = resumed.collect()
+    assert not torch.equal(got["pixels_small"][:, 0], got["pixels_small"][:, -1])  # it drove
+    for key in ("pixels_small", "aux", "action", ("next", "pixels_small")):
+        assert torch.equal(got[key], expected[key]), key
+    older = torch.load(ckpt, weights_only=False)
+    del older["rng"]["env_numpy"]  # a checkpoint written before the generators were kept
+    with caplog.at_level("WARNING", logger="infogail_trl.trainer"):
+        resumed.load_state_dict(older)
+    assert "the resume draws other episodes" in caplog.text
+
+
 def test_a_profile_cuts_one_task_only_through_its_budget_file():
     """configs/budget/<profile>_<env>.yaml: cpu_traffic cuts traffic's envs and iterations,
     cpu_turn raises turn's iterations; pass under the same profile keeps its own (no budget

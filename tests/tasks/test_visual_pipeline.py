@@ -242,6 +242,35 @@ def test_the_visual_presets_build(name):
     assert "state_value" in nets.value(td.clone()).keys()
 
 
+@pytest.mark.parametrize("name", ["pass", "turn", "traffic"])
+def test_the_faithful_profile_builds_the_authors_networks(name):
+    """``profile=faithful`` (for a GPU; ImageNet weights, here replaced by a random init): the
+    ResNet-50 layer3 map of the full frame, 1024x7x13, into the 256-wide policy convs."""
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose(
+            "config",
+            overrides=[f"experiment={name}", "profile=faithful", "env.features.weights=null"],
+        )
+    assert (cfg.trainer.iterations, cfg.trainer.bc_epochs) == (500, 5000)
+    task = build_task(cfg)
+    assert task.frame_shape == (3, 110, 200) and task.feature_shape == (1024, 7, 13)
+    trunk = task.features_transform()
+    frames = torch.randint(0, 256, (2, *task.frame_shape), dtype=torch.uint8)
+    features = trunk(TensorDict(pixels=frames, batch_size=[2]))["features"]
+    assert features.shape == (2, 1024, 7, 13)
+    nets = build_networks(cfg, task=task)
+    td = TensorDict(
+        features=features,
+        pixels_small=torch.zeros(2, 3, 50, 50, dtype=torch.uint8),
+        aux=torch.zeros(2, AUX_DIM),
+        latent=torch.eye(int(cfg.latent.dim))[:2] if cfg.latent.dim > 1 else torch.ones(2, 1),
+        batch_size=[2],
+    )
+    assert nets.policy(td.clone())["action"].shape == (2, 2)
+    first_conv = next(m for m in nets.policy.modules() if isinstance(m, torch.nn.Conv2d))
+    assert (first_conv.in_channels, first_conv.out_channels) == (1024, 256)
+
+
 def _quick_pass_trainer(demos: Path, run_dir: Path):
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose(

@@ -36,15 +36,18 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from infogail_trl.envs import CirclesEnv
-from infogail_trl.experiment import build_trainer, load_expert_demos, make_evaluate_fn
+from infogail_trl.experiment import (
+    build_trainer,
+    compose_config,
+    load_expert_demos,
+    make_evaluate_fn,
+)
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 TARGET_ACCURACY = 0.95
 TARGET_MODES = 3
 DEFAULT_RUN_LIMIT_S, DEFAULT_RUN_AIM_S = 300.0, 120.0
@@ -52,8 +55,7 @@ DEFAULT_RUN_LIMIT_S, DEFAULT_RUN_AIM_S = 300.0, 120.0
 
 def make_cfg(overrides: list[str]) -> DictConfig:
     """The composed hydra config of ``experiment=circles`` plus ``overrides``."""
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose("config", overrides=["experiment=circles", *overrides])
+    return compose_config("experiment=circles", *overrides)
 
 
 def _load() -> str:

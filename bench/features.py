@@ -39,12 +39,10 @@ from dataclasses import asdict, dataclass, field
 from types import SimpleNamespace
 
 import torch
-from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from infogail_trl.cli.train import CONFIG_DIR
-from infogail_trl.experiment import build_networks
+from infogail_trl.experiment import build_networks, compose_config
 from infogail_trl.objectives.trpo import TRPOLoss, trpo_step
 from infogail_trl.tasks import TaskInputs
 from infogail_trl.transforms.resnet_features import ResNetFeatures
@@ -165,8 +163,7 @@ def visual_networks(feature_shape: tuple[int, ...], channels: list[int] | None =
     overrides = ["model=visual", f"latent.dim={LATENT_DIM}", "data_root=."]
     if channels is not None:
         overrides.append(f"model.conv_channels=[{','.join(map(str, channels))}]")
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
+    cfg = compose_config(*overrides)
     task = SimpleNamespace(  # build_networks reads only a task's inputs
         inputs=TaskInputs(
             action_dim=ACTION_DIM,

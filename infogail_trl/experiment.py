@@ -43,6 +43,7 @@ __all__ = [
     "build_networks",
     "build_task",
     "build_trainer",
+    "compose_config",
     "evaluate_policy",
     "load_expert_demos",
     "load_run",
@@ -77,6 +78,22 @@ def resume_run_dir(resume: str | None, default: str) -> str:
 OmegaConf.register_new_resolver("infogail.run_dir", resume_run_dir, replace=True)
 
 
+def compose_config(*overrides: str) -> DictConfig:
+    """The config that ``infogail-train <overrides>`` composes (``configs/``), for a notebook.
+
+    Example:
+        >>> cfg = compose_config("experiment=circles_gail", "seed=3")
+        >>> cfg.name, cfg.seed, cfg.trainer.lambda_info
+        ('circles_gail', 3, 0.0)
+    """
+    from hydra import compose, initialize_config_dir
+
+    from infogail_trl.cli.train import CONFIG_DIR
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
 def _env_cfg(cfg: DictConfig) -> DictConfig:
     if "env" not in cfg or cfg.env is None:
         raise KeyError("config: missing the 'env' group (e.g. env=circles)")
@@ -84,7 +101,13 @@ def _env_cfg(cfg: DictConfig) -> DictConfig:
 
 
 def build_task(cfg: DictConfig) -> Task:
-    """The task of ``cfg.env`` (its ``task`` field is the class's import path)."""
+    """The task of ``cfg.env`` (its ``task`` field is the class's import path).
+
+    Example:
+        >>> task = build_task(compose_config("experiment=pass"))
+        >>> type(task).__name__, task.n_envs, task.horizon
+        ('PassTask', 10, 100)
+    """
     return load_task(OmegaConf.to_container(_env_cfg(cfg), resolve=True))
 
 
@@ -98,6 +121,11 @@ def trainer_config(cfg: DictConfig) -> TrainerConfig:
 
     Unknown keys are errors. ``frames_per_batch`` defaults to one episode per env of every
     collector worker: ``num_workers * env.n_envs * env.horizon``.
+
+    Example:
+        >>> config = trainer_config(compose_config("experiment=circles", "env.n_envs=4"))
+        >>> config.frames_per_batch, config.critic_loss
+        (512, 'gan')
     """
     fields = {f.name for f in dataclasses.fields(TrainerConfig)}
     values = OmegaConf.to_container(cfg.get("trainer", {}), resolve=True)
@@ -134,11 +162,7 @@ def make_env_fn(cfg: DictConfig, *, task: Task | None = None) -> EnvFactory:
     """The picklable ``create_env_fn(seed)`` of ``cfg``: one worker's env and its LatentCode.
 
     Example:
-        >>> from hydra import compose, initialize_config_dir
-        >>> from infogail_trl.cli.train import CONFIG_DIR
-        >>> with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        ...     cfg = compose("config", overrides=["experiment=circles", "data_root=."])
-        >>> make_env_fn(cfg)(seed=0).batch_size
+        >>> make_env_fn(compose_config("experiment=circles"))(seed=0).batch_size
         torch.Size([32])
     """
     task = build_task(cfg) if task is None else task
@@ -154,7 +178,13 @@ def build_env(
     task: Task | None = None,
     device: torch.device | str | None = None,
 ) -> TransformedEnv:
-    """The task's batched env with its latent code transform (``latent`` reused when given)."""
+    """The task's batched env with its latent code transform (``latent`` reused when given).
+
+    Example:
+        >>> env = build_env(compose_config("experiment=circles"), batch_size=4, seed=0)
+        >>> env.rollout(3)["latent"].shape  # 4 envs, 3 steps, a one-hot code of 3
+        torch.Size([4, 3, 3])
+    """
     task = build_task(cfg) if task is None else task
     return task.make_env(
         batch_size=batch_size,
@@ -257,6 +287,11 @@ def build_networks(cfg: DictConfig, *, task: Task | None = None) -> Networks:
     (``configs/model/mlp.yaml``: the circles MLPs; ``configs/model/visual.yaml``: the authors'
     visual networks). Options a config leaves out (e.g. a run folder's ``config.yaml`` written
     before they existed) keep the builders' defaults.
+
+    Example:
+        >>> nets = build_networks(compose_config("experiment=circles"))
+        >>> nets.policy.in_keys, nets.critic.out_keys
+        (['observation', 'latent'], ['critic_score'])
     """
     task = build_task(cfg) if task is None else task
     inputs = task.inputs
@@ -321,6 +356,14 @@ def load_expert_demos(
 
     ``split``: ``"all"``, ``"train"`` (what the trainer imitates) or ``"heldout"`` (what the
     posterior is scored on), as :meth:`~infogail_trl.tasks.Task.split_demos` divides them.
+
+    Example:
+        >>> import tempfile
+        >>> root = tempfile.mkdtemp()  # the demonstrations are recorded there on first use
+        >>> cfg = compose_config("experiment=circles", f"data_root={root}")
+        >>> demos = load_expert_demos(cfg)
+        >>> demos["mode"].unique().tolist(), demos.shape  # 3 modes x 20 demos x 128 steps
+        ([0, 1, 2], torch.Size([7680]))
     """
     task = build_task(cfg) if task is None else task
     if split not in _SPLITS:
@@ -387,6 +430,18 @@ def build_trainer(
     ``expert``: the demonstrations to imitate, ``heldout``: those the posterior is scored on
     during training; both default to the task's split (:meth:`~infogail_trl.tasks.Task.
     split_demos`) of its demonstrations.
+
+    Example:
+        >>> from infogail_trl.experts import collect_circles_demos
+        >>> cfg = compose_config(
+        ...     "experiment=circles", "env.n_envs=4", "trainer.bc_epochs=1",
+        ...     "trainer.progress_bar=false")
+        >>> demos = collect_circles_demos(episodes_per_mode=2, seed=0)
+        >>> with build_trainer(cfg, expert=demos, evaluate=False) as trainer:
+        ...     bc_losses = trainer.pretrain_bc()
+        ...     stats = trainer.train_iteration()  # the paper's iteration, one step per line
+        >>> trainer.iteration, stats["frames"]
+        (1, 512)
     """
     config = trainer_config(cfg)
     device = resolve_device(str(cfg.get("device", "auto")))

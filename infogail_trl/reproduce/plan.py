@@ -13,7 +13,8 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from infogail_trl._atomic import atomic_write_text
-from infogail_trl.cli.train import CONFIG_DIR, RESUME_MUTABLE, config_differences
+from infogail_trl.cli.train import RESUME_MUTABLE, config_differences
+from infogail_trl.experiment import compose_config
 
 __all__ = [
     "ALGOS",
@@ -116,18 +117,11 @@ def compose_run_config(
         >>> cfg.name, cfg.seed, cfg.trainer.lambda_info, cfg.profile_name
         ('pass_gail', 1, 0.0, 'quick')
     """
-    from hydra import compose, initialize_config_dir
-
     if profile not in PROFILES:
         raise ValueError(f"compose_run_config: unknown profile {profile!r}; known: {PROFILES}")
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(
-            "config",
-            overrides=[
-                *_overrides(task, algo, profile=profile, seed=seed, data_root=data_root),
-                *overrides,
-            ],
-        )
+    return compose_config(
+        *_overrides(task, algo, profile=profile, seed=seed, data_root=data_root), *overrides
+    )
 
 
 #: InfoGAIL's evaluation points by default (BC init, two between, the end): `--progress-points`

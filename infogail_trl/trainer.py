@@ -895,14 +895,18 @@ def _set_env_generators_state(env: EnvBase, states: list[torch.Tensor]) -> None:
         g.set_state(s)
 
 
+def _base_env(env: EnvBase) -> EnvBase:
+    """``env`` without its ``TransformedEnv`` layers."""
+    while hasattr(env, "base_env"):
+        env = env.base_env
+    return env
+
+
 def _gym_generators(env: EnvBase) -> list[np.random.Generator]:
     """The numpy generators of a gymnasium-backed base env, one per (sub-)env of a
     ``SyncVectorEnv``: what draws each episode's scenario at reset (highway-env draws all of
     its randomness from the env's ``np_random``). Empty for other envs."""
-    base = env
-    while hasattr(base, "base_env"):
-        base = base.base_env
-    gym_env = getattr(base, "_env", None)
+    gym_env = getattr(_base_env(env), "_env", None)
     if isinstance(gym_env, gymnasium.vector.SyncVectorEnv):
         return [e.unwrapped.np_random for e in gym_env.envs]
     if isinstance(gym_env, gymnasium.Env):

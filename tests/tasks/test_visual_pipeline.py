@@ -246,11 +246,9 @@ def test_the_visual_presets_build(name):
 def test_the_faithful_profile_builds_the_authors_networks(name):
     """``profile=faithful`` (for a GPU; ImageNet weights, here replaced by a random init): the
     ResNet-50 layer3 map of the full frame, 1024x7x13, into the 256-wide policy convs."""
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[f"experiment={name}", "profile=faithful", "env.features.weights=null"],
-        )
+    cfg = experiment.compose_config(
+        f"experiment={name}", "profile=faithful", "env.features.weights=null"
+    )
     assert (cfg.trainer.iterations, cfg.trainer.bc_epochs) == (500, 5000)
     task = build_task(cfg)
     assert task.frame_shape == (3, 110, 200) and task.feature_shape == (1024, 7, 13)
@@ -272,20 +270,16 @@ def test_the_faithful_profile_builds_the_authors_networks(name):
 
 
 def _quick_pass_trainer(demos: Path, run_dir: Path):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[
-                "experiment=pass",
-                "profile=quick",
-                f"data_root={run_dir.parent}",
-                f"env.demos.path={demos}",
-                "env.demos.episodes_per_mode=5",
-                "env.horizon=8",
-                "env.features.batch_size=4",
-                "trainer.checkpoint_every=1",
-            ],
-        )
+    cfg = experiment.compose_config(
+        "experiment=pass",
+        "profile=quick",
+        f"data_root={run_dir.parent}",
+        f"env.demos.path={demos}",
+        "env.demos.episodes_per_mode=5",
+        "env.horizon=8",
+        "env.features.batch_size=4",
+        "trainer.checkpoint_every=1",
+    )
     return experiment.build_trainer(cfg, evaluate=False, run_dir=run_dir)
 
 

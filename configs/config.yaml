@@ -47,6 +47,10 @@ eval:
   episodes_per_code: 30
   # sampled rollouts: a code that does not select a mode shows as a mixture (code consistency)
   deterministic: false
+  # with sampled actions, roll the same scenarios out again with the policy's mean action and
+  # add those scores under metrics["mean_action"] (how much of a crash rate is the policy's own
+  # exploration noise); infogail-eval --mean-action RUN adds them to a trained run
+  mean_action_rollouts: false
   rollouts_during_training: false
   # evaluation envs are seeded with seed + seed_offset (training envs with seed, seed + 1, ...):
   # a large offset evaluates on scenarios no training episode started from

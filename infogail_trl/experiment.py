@@ -497,20 +497,36 @@ def evaluate_policy(
     """Posterior accuracy on ``expert`` and the task's per-code rollout metrics (``cfg.eval``).
 
     ``eval.episodes_per_code`` rollouts per code of ``env.horizon`` steps, seeded with ``seed +
-    eval.seed_offset`` (an offset far from the training envs' seeds: held-out scenarios);
+    eval.seed_offset`` (``"eval_seed"``; an offset far from the training envs' seeds: held-out
+    scenarios);
     actions are sampled (``eval.deterministic=false``, the default): a code that does not select
     a mode then shows as a mixture of modes, which is what code consistency measures.
-    ``return_trajectories=True`` adds ``"trajectories"``: what
+    ``eval.mean_action_rollouts=true`` rolls the same scenarios out once more with the policy's
+    mean action and adds their scores under ``"mean_action"`` (a dict: the same keys as the
+    task's rollout metrics, no posterior): how much of a crash rate is the policy's own
+    exploration noise. ``return_trajectories=True`` adds ``"trajectories"``: what
     :meth:`~infogail_trl.tasks.Task.trajectories` keeps of the rollouts (not JSON-serialisable).
+
+    Example:
+        >>> from infogail_trl.experts import collect_circles_demos
+        >>> cfg = compose_config("experiment=circles", "eval.episodes_per_code=2",
+        ...                      "eval.mean_action_rollouts=true")
+        >>> nets = build_networks(cfg)  # untrained: Q near chance, the codes select no circle
+        >>> m = evaluate_policy(cfg, policy=nets.policy, posterior=nets.posterior,
+        ...                     expert=collect_circles_demos(episodes_per_mode=2, horizon=16))
+        >>> m["episodes_per_code"], m["deterministic"], m["mean_action"]["deterministic"]
+        (2, False, True)
+        >>> 0.0 <= m["posterior_accuracy"] <= 1.0, len(m["mean_action"]["trajectory_mode"])
+        (True, 6)
     """
     from infogail_trl import evaluation
 
     task = build_task(cfg) if task is None else task
     settings = cfg.get("eval", {})
     device = _module_device(policy)
-    metrics = evaluation.evaluate_codes(
+    deterministic = bool(settings.get("deterministic", False))
+    rollouts = dict(
         policy=policy,
-        posterior=posterior,
         env_factory=lambda n: build_env(cfg, batch_size=n, task=task, device=device),
         latent=build_latent(cfg),
         expert=expert,
@@ -518,9 +534,20 @@ def evaluate_policy(
         episodes_per_code=int(settings.get("episodes_per_code", 30)),
         steps=task.horizon,
         seed=int(cfg.get("seed", 0)) + int(settings.get("seed_offset", 0)),
-        deterministic=bool(settings.get("deterministic", False)),
-        return_rollout=return_trajectories,
     )
+    metrics = evaluation.evaluate_codes(
+        posterior=posterior,
+        deterministic=deterministic,
+        return_rollout=return_trajectories,
+        **rollouts,
+    )
+    metrics["eval_seed"] = metrics.pop("seed")
+    if bool(settings.get("mean_action_rollouts", False)) and not deterministic:
+        again = evaluation.evaluate_codes(posterior=None, deterministic=True, **rollouts)
+        again["eval_seed"] = again.pop("seed")
+        metrics["mean_action"] = {
+            k: v for k, v in again.items() if k not in evaluation.POSTERIOR_METRICS
+        }
     if return_trajectories:
         rollout = metrics.pop("rollout")
         metrics["trajectories"] = {k: v.cpu() for k, v in task.trajectories(rollout).items()}

@@ -10,19 +10,18 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from infogail_trl import load_run
 from infogail_trl.cli import evaluate
 from infogail_trl.cli.train import (
-    CONFIG_DIR,
     ResumeConfigError,
     check_resume_config,
     config_differences,
     run_training,
 )
 from infogail_trl.evaluation import find_latent
+from infogail_trl.experiment import compose_config
 
 TINY = [
     "env.n_envs=4",
@@ -39,11 +38,7 @@ TINY = [
 
 
 def compose_cfg(experiment: str, data_root: Path, *extra: str):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(
-            "config",
-            overrides=[f"experiment={experiment}", f"data_root={data_root}", *TINY, *extra],
-        )
+    return compose_config(f"experiment={experiment}", f"data_root={data_root}", *TINY, *extra)
 
 
 @pytest.fixture(scope="module")

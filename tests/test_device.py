@@ -10,14 +10,12 @@ import dataclasses
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from torchrl.envs import Compose, DeviceCastTransform, TransformedEnv
 
 from infogail_trl._device import resolve_device
-from infogail_trl.cli.train import CONFIG_DIR
 from infogail_trl.envs import CirclesEnv
-from infogail_trl.experiment import build_trainer
+from infogail_trl.experiment import build_trainer, compose_config
 from infogail_trl.experts import collect_circles_demos
 from infogail_trl.trainer import InfoGAILTrainer, TrainerConfig
 from infogail_trl.transforms import LatentCode
@@ -31,25 +29,21 @@ def demos():
 
 
 def small_trainer(demos, device: str, *overrides: str, run_dir=None):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[
-                "experiment=circles",
-                "data_root=/nonexistent",
-                "env.n_envs=4",
-                "env.horizon=32",
-                "trainer.progress_bar=false",
-                "trainer.bc_epochs=1",
-                "trainer.critic_steps=2",
-                "trainer.posterior_steps=2",
-                "++trainer.value_epochs=1",
-                "trainer.critic_batch_size=32",
-                "trainer.posterior_batch_size=32",
-                f"++device={device}",
-                *overrides,
-            ],
-        )
+    cfg = compose_config(
+        "experiment=circles",
+        "data_root=/nonexistent",
+        "env.n_envs=4",
+        "env.horizon=32",
+        "trainer.progress_bar=false",
+        "trainer.bc_epochs=1",
+        "trainer.critic_steps=2",
+        "trainer.posterior_steps=2",
+        "++trainer.value_epochs=1",
+        "trainer.critic_batch_size=32",
+        "trainer.posterior_batch_size=32",
+        f"++device={device}",
+        *overrides,
+    )
     return build_trainer(cfg, expert=demos, evaluate=False, run_dir=run_dir)
 
 

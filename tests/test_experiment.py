@@ -7,13 +7,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
-from infogail_trl.cli.train import CONFIG_DIR
 from infogail_trl.experiment import (
     build_collector,
     build_task,
     build_trainer,
+    compose_config,
     make_env_fn,
     trainer_config,
 )
@@ -29,10 +28,7 @@ SMALL = [
 
 
 def small_cfg(data_root: Path, *extra: str):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(
-            "config", overrides=["experiment=circles", f"data_root={data_root}", *SMALL, *extra]
-        )
+    return compose_config("experiment=circles", f"data_root={data_root}", *SMALL, *extra)
 
 
 def test_task_and_env_factory_from_the_config(tmp_path):

@@ -9,16 +9,14 @@ from pathlib import Path
 import nbformat
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from nbclient import NotebookClient
 from omegaconf import DictConfig
 
-from infogail_trl.experiment import build_networks, trainer_config
+from infogail_trl.experiment import build_networks, compose_config, trainer_config
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 CIRCLES = NOTEBOOKS / "01_circles_infogail.ipynb"
 TRANSFORMS = NOTEBOOKS / "02_transforms_in_your_agent.ipynb"
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # TrainerConfig fields the notebook sets from its budget, not from configs/
 BUDGET_FIELDS = {
     "seed",
@@ -69,8 +67,7 @@ def _marked(nb: nbformat.NotebookNode, mark: str) -> dict:
 
 
 def _circles_cfg(data_root: Path) -> DictConfig:
-    with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        return compose("config", overrides=["experiment=circles", f"data_root={data_root}"])
+    return compose_config("experiment=circles", f"data_root={data_root}")
 
 
 def _stream_text(nb: nbformat.NotebookNode) -> str:

@@ -54,9 +54,7 @@ def test_readme_shows_train_commands():
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_train_commands_use_known_config_groups(page):
-    from hydra import compose, initialize_config_dir
-
-    from infogail_trl.cli.train import CONFIG_DIR
+    from infogail_trl.experiment import compose_config
 
     lines = _train_commands(page)
     for words in lines:
@@ -66,8 +64,7 @@ def test_train_commands_use_known_config_groups(page):
             words = [w.split(",")[0] if "=" in w and "[" not in w else w for w in words]
         overrides = [w for w in words if "=" in w and not w.startswith(("resume=", "-", "["))]
         overrides = [w for w in overrides if not any(p in w for p in ("...", "<", "$"))]
-        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-            compose("config", overrides=overrides)  # an unknown group or key raises here
+        compose_config(*overrides)  # an unknown group or key raises here
 
 
 LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")

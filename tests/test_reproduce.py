@@ -237,6 +237,10 @@ def test_traffic_trains_every_row_of_table2_on_heldout_scenarios(reproduced_traf
         # evaluated on held-out scenarios: 2 episodes, env seeds 1000000 + i
         assert metrics["eval_seed"] == 1_000_000 and len(metrics["distances"]) == 2
         assert metrics["mean_distance"] == pytest.approx(np.mean(metrics["distances"]), abs=0.01)
+        # and once more with the policy's mean action, on the same scenarios
+        mean_action = metrics["mean_action"]
+        assert mean_action["deterministic"] is True and metrics["deterministic"] is False
+        assert mean_action["eval_seed"] == 1_000_000 and len(mean_action["distances"]) == 2
         configs[row] = OmegaConf.load(run / "config.yaml")
         if row != "bc":  # the learning curve: one distance per iteration
             curve = run / "logs" / "scalars" / "rollout" / "mean_distance.csv"
@@ -276,6 +280,12 @@ def test_traffic_results_hold_table2_the_expert_targets_and_curves(reproduced_tr
     assert re.search(
         r"\| InfoGAIL at least as far as InfoGAIL \\ RB \| [0-9.]+ vs [0-9.]+ \|", text
     )
+    mean_action = text.split("### Table 2 with the policies' mean action", 1)[1]
+    mean_action = mean_action.split("### Per run", 1)[0]
+    for label, number in paper.items():
+        assert re.search(rf"\| {re.escape(label)} \| [0-9.]+[^|]*\|.*\| {number} \|", mean_action)
+    assert "| InfoGAIL within 10 % of the expert's distance |" in mean_action
+    assert "mean action: distance" in text.split("### Per run", 1)[1]
     assert (out / "figures" / "traffic" / "learning_curves.png").stat().st_size > 5000
     assert "![traffic learning curves](figures/traffic/learning_curves.png)" in text
 
@@ -351,3 +361,24 @@ def test_the_settings_table_has_one_column_per_task():
     assert "| iterations (InfoGAIL, GAIL) | 60 | 120 | 40 |" in table
     assert "| envs per iteration | 10 | 10 | 4 |" in table
     assert all(row.count("|") == 5 for row in table)
+
+
+@pytest.mark.parametrize(
+    ("out", "points", "results_only"),
+    [("docs/results/cpu", 4, False), ("docs/results/cpu", 4, True), ("o", 6, False)],
+)
+def test_the_page_command_parses_back_to_the_same_plan(out, points, results_only):
+    """The command a results page states is the one that made it: it parses, overrides
+    included, whatever option comes last before them (a list of seeds, a flag)."""
+    import shlex
+    from pathlib import Path
+
+    overrides = ["threads=1", "+env.expert_noise.sigma=[0.30,0.08]"]
+    command = reproduce._command(
+        "cpu", ["pass", "traffic"], [0, 1, 2], overrides, out=Path(out), points=points,
+        results_only=results_only,
+    )  # fmt: skip
+    args = reproduce._parser().parse_args(shlex.split(command)[1:])
+    assert (args.profile, args.tasks, args.seeds) == ("cpu", ["pass", "traffic"], [0, 1, 2])
+    assert args.overrides == overrides and args.results_only is results_only
+    assert args.progress_points == points and (args.out or "docs/results/cpu") == out

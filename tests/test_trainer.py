@@ -4,29 +4,23 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
-from infogail_trl.cli.train import CONFIG_DIR
 from infogail_trl.evaluation import posterior_accuracy
-from infogail_trl.experiment import build_trainer, trainer_config
+from infogail_trl.experiment import build_trainer, compose_config, trainer_config
 from infogail_trl.experts import collect_circles_demos
 
 
 def make_cfg(*overrides: str) -> DictConfig:
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose(
-            "config",
-            overrides=[
-                "experiment=circles",
-                "data_root=/nonexistent",  # expert data is passed in: nothing is read from disk
-                "env.n_envs=8",
-                "trainer.progress_bar=false",
-                "trainer.bc_epochs=2",
-                "++device=cpu",  # exactness on the CPU; tests/test_device.py covers CUDA
-                *overrides,
-            ],
-        )
+    return compose_config(
+        "experiment=circles",
+        "data_root=/nonexistent",  # expert data is passed in: nothing is read from disk
+        "env.n_envs=8",
+        "trainer.progress_bar=false",
+        "trainer.bc_epochs=2",
+        "++device=cpu",  # exactness on the CPU; tests/test_device.py covers CUDA
+        *overrides,
+    )
 
 
 @pytest.fixture(scope="module")

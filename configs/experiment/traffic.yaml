@@ -52,3 +52,5 @@ eval:
   # with seed, seed + 1, ... (one per env)
   episodes_per_code: 20
   seed_offset: 1000000
+  # the same scenarios again with each policy's mean action: Table 2 with both
+  mean_action_rollouts: true

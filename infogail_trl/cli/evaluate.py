@@ -1,6 +1,7 @@
 """``infogail-eval``: evaluate a run folder, or draw the paper's Figure 2 from several runs.
 
 infogail-eval RUN_DIR                       # metrics.json + report.md + figures/ in RUN_DIR
+infogail-eval --mean-action RUN_DIR         # ... and the rollouts with the mean action
 infogail-eval --compare BC_RUN GAIL_RUN INFOGAIL_RUN --out figure2.png
 infogail-eval --table RUN [RUN ...]         # a markdown table of the runs' metrics.json
 infogail-eval --feedback aux:0:0.1667 RUN   # does the action follow aux[0] (speed / 30) +-5 m/s?
@@ -38,9 +39,18 @@ TABLE_COLUMNS = (
 
 
 def evaluate_run(
-    run_dir: str | Path, *, episodes_per_code: int | None = None, seed: int | None = None
+    run_dir: str | Path,
+    *,
+    episodes_per_code: int | None = None,
+    seed: int | None = None,
+    mean_action: bool = False,
 ) -> dict:
-    """Recompute a run's metrics from its checkpoint and rewrite its report; returns them."""
+    """Recompute a run's metrics from its checkpoint and rewrite its report; returns them.
+
+    ``mean_action=True`` adds the rollouts with the policy's mean action
+    (``eval.mean_action_rollouts``) under ``"mean_action"``. Keys of the run's ``metrics.json``
+    that an evaluation does not compute (its training's: iterations, wall time, stages) are kept.
+    """
     from infogail_trl import evaluation
     from infogail_trl.experiment import evaluate_policy, load_run
 
@@ -50,6 +60,8 @@ def evaluate_run(
         cfg.eval.episodes_per_code = int(episodes_per_code)
     if seed is not None:
         cfg.seed = int(seed)
+    if mean_action:
+        cfg.eval.mean_action_rollouts = True
     metrics = evaluate_policy(
         cfg,
         policy=run.policy,
@@ -59,10 +71,9 @@ def evaluate_run(
         task=run.task,
     )
     trajectories = metrics.pop("trajectories")
-    previous = run.metrics or {}
-    for key in ("name", "algo", "iterations", "env_frames", "train_wall_time_s", "expert_pairs"):
-        if key in previous:
-            metrics.setdefault(key, previous[key])
+    for key, value in (run.metrics or {}).items():
+        if key != "mean_action":  # an evaluation's own scores are never carried over
+            metrics.setdefault(key, value)
     run_dir = Path(run_dir)
     torch.save(trajectories, run_dir / "eval_trajectories.pt")
     figures = run.task.figures(trajectories, out_dir=run_dir / "figures", label=str(cfg.algo.name))
@@ -256,6 +267,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", default="figure2.png", help="output PNG of --compare")
     parser.add_argument("--episodes-per-code", type=int, default=None)
     parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument(
+        "--mean-action",
+        action="store_true",
+        help="also roll out with the policy's mean action (metrics['mean_action'])",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -270,7 +286,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(compare_runs(args.runs, args.out))
         else:
             for run in args.runs:
-                m = evaluate_run(run, episodes_per_code=args.episodes_per_code, seed=args.seed)
+                m = evaluate_run(
+                    run,
+                    episodes_per_code=args.episodes_per_code,
+                    seed=args.seed,
+                    mean_action=args.mean_action,
+                )
                 print(
                     json.dumps(
                         {run: {k: v for k, v in m.items() if not isinstance(v, (list, dict))}}

@@ -115,24 +115,33 @@ def _command(
     profile: str,
     tasks: Sequence[str],
     seeds: Sequence[int],
-    extra: Sequence[str],
+    overrides: Sequence[str],
     *,
     out: Path,
     points: int = DEFAULT_PROGRESS_POINTS,
+    results_only: bool = False,
 ) -> str:
-    """The command that rewrites the page: the options that changed the plan, then ``extra``.
+    """The command that rewrites the page: the options that changed the plan, then the
+    overrides (after ``--`` where they would otherwise be read as more ``--seeds``).
 
     Example:
-        >>> _command("cpu", ["turn"], [0], ["-x"], out=Path("o"), points=6)
-        'infogail-reproduce --profile cpu --tasks turn --seeds 0 --out o --progress-points 6 -x'
+        >>> _command("cpu", ["turn"], [0], ["seed=1"], out=Path("o"), points=6)
+        'infogail-reproduce --profile cpu --tasks turn --seeds 0 --out o --progress-points 6 seed=1'
+        >>> _command("cpu", ["turn"], [0, 1], ["threads=1"], out=Path("docs/results/cpu"))
+        'infogail-reproduce --profile cpu --tasks turn --seeds 0 1 -- threads=1'
     """
     words = ["infogail-reproduce", "--profile", profile, "--tasks", *tasks, "--seeds"]
     words += [str(s) for s in seeds]
+    after_seeds = len(words)
     if out != Path("docs") / "results" / profile:
         words += ["--out", shlex.quote(str(out))]
     if int(points) != DEFAULT_PROGRESS_POINTS:  # the stages a run must have to count as done
         words += ["--progress-points", str(int(points))]
-    return " ".join([*words, *extra])
+    if results_only:
+        words.append("--results-only")
+    if overrides and len(words) == after_seeds:
+        words.append("--")
+    return " ".join([*words, *(shlex.quote(o) for o in overrides)])
 
 
 # ------------------------------------------------------------------------------ entry
@@ -231,9 +240,10 @@ def reproduce(
         profile,
         tasks,
         [int(s) for s in seeds],
-        [*overrides, *(["--results-only"] * results_only)],
+        list(overrides),
         out=out,
         points=points,
+        results_only=results_only,
     )
     options = TABLE1_OPTIONS.get(profile, {})
     cfg = runs[0].config
@@ -304,8 +314,7 @@ def reproduce(
     return path
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Console entry point of ``infogail-reproduce``."""
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="infogail-reproduce", description=__doc__.split("\n")[0].split(": ", 1)[1]
     )
@@ -345,7 +354,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="train nothing: results.md from the complete runs, the others listed as missing",
     )
     parser.add_argument("overrides", nargs="*", help="hydra overrides for every run (KEY=VALUE)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point of ``infogail-reproduce``."""
+    args = _parser().parse_args(argv)
     torch.set_num_threads(1)
     try:
         reproduce(

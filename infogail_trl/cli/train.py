@@ -243,7 +243,6 @@ def _run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         return_trajectories=True,
         task=task,
     )
-    metrics["eval_seed"] = metrics.pop("seed")
     metrics.update(
         {
             "name": str(cfg.name),

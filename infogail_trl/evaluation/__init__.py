@@ -64,6 +64,7 @@ from infogail_trl.evaluation.driving import (
 )
 from infogail_trl.evaluation.evaluate import (
     CODE_SELECTION_METRICS,
+    POSTERIOR_METRICS,
     ModeMetrics,
     evaluate_codes,
     selects_codes,
@@ -109,6 +110,7 @@ from infogail_trl.evaluation.rollouts import find_latent, rollout_codes
 
 __all__ = [
     "CODE_SELECTION_METRICS",
+    "POSTERIOR_METRICS",
     "DEGENERATE_RADIUS",
     "METHODS",
     "PAPER_TABLE1_PASS",

@@ -17,14 +17,22 @@ from infogail_trl.evaluation.matching import CodePredictor, posterior_accuracy
 from infogail_trl.evaluation.rollouts import rollout_codes
 from infogail_trl.transforms.latent_code import LatentCode
 
-__all__ = ["CODE_SELECTION_METRICS", "ModeMetrics", "evaluate_codes", "selects_codes"]
+__all__ = [
+    "CODE_SELECTION_METRICS",
+    "POSTERIOR_METRICS",
+    "ModeMetrics",
+    "evaluate_codes",
+    "selects_codes",
+]
+
+#: The scores of the posterior on the expert's pairs (no rollout needed).
+POSTERIOR_METRICS = ("posterior_accuracy", "posterior_code_to_mode")
 
 #: The scores of how codes select modes. With a single code there is no choice to score (its
 #: posterior accuracy would be 1 and its "consistency" the share of rollouts that follow the one
 #: mode, e.g. do not crash): :func:`evaluate_codes` sets them to None.
 CODE_SELECTION_METRICS = (
-    "posterior_accuracy",
-    "posterior_code_to_mode",
+    *POSTERIOR_METRICS,
     "modes_reproduced",
     "code_consistency",
 )
@@ -112,7 +120,7 @@ def evaluate_codes(
     )
     code_index = td.get("code_index")[:, 0]
     single = not selects_codes(codes.shape[0])
-    metrics: dict[str, Any] = {"posterior_accuracy": None, "posterior_code_to_mode": None}
+    metrics: dict[str, Any] = dict.fromkeys(POSTERIOR_METRICS)
     if posterior is not None and not single:
         acc, mapping = posterior_accuracy(
             posterior, expert, num_codes=latent.dim if latent.discrete else None

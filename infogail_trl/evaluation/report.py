@@ -67,6 +67,9 @@ def write_report(
         'report.md'
         >>> json.loads((run / "metrics.json").read_text())["modes_reproduced"]
         3
+        >>> _ = write_report(run, metrics={**m, "mean_action": {"crash_rate": 0.25}})
+        >>> "| mean_action.crash_rate | 0.25 |" in (run / "report.md").read_text()
+        True
     """
     run_dir = Path(run_dir)
     missing = [k for k in REQUIRED_METRICS if k not in metrics]
@@ -78,10 +81,14 @@ def write_report(
 
     lines = [f"# {title}", "", "## Metrics", "", "| metric | value |", "|---|---|"]
     ordered = list(REQUIRED_METRICS) + [k for k in clean if k not in REQUIRED_METRICS]
-    for key in ordered:
-        if key in ("trajectory_mode",):
-            continue
-        lines.append(f"| {key} | {_cell(clean[key])} |")
+    skipped = ("trajectory_mode",)
+    for key in (k for k in ordered if k not in skipped):
+        value = clean[key]
+        if isinstance(value, dict):  # a group of metrics (e.g. mean_action): one row each
+            rows = [(f"{key}.{k}", v) for k, v in value.items() if k not in skipped]
+        else:
+            rows = [(key, value)]
+        lines += [f"| {name} | {_cell(v)} |" for name, v in rows]
     lines += ["", "Full metrics: [metrics.json](metrics.json)", ""]
     if figures:
         lines += ["## Figures", ""]

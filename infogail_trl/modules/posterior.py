@@ -40,7 +40,17 @@ class Posterior(TensorDictModuleBase):
     codes: writes ``posterior_loc`` and ``posterior_scale``, and, when the input holds the code
     ``latent_key``, ``posterior_log_prob`` ``[...]`` (:attr:`log_prob_key`).
     :meth:`log_prob` scores the code in ``latent_key``; :meth:`predict` gives the most likely code
-    index (discrete).
+    index (discrete). :func:`make_posterior` builds one from the task's shapes.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from infogail_trl.modules import make_posterior
+        >>> q = make_posterior(observation_dim=4, action_dim=2, latent_dim=3)
+        >>> td = TensorDict(observation=torch.zeros(5, 4), action=torch.zeros(5, 2),
+        ...                 batch_size=[5])
+        >>> q(td)["posterior_logits"].shape, q.predict(td).shape
+        (torch.Size([5, 3]), torch.Size([5]))
     """
 
     def __init__(

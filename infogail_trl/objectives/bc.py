@@ -15,6 +15,17 @@ def bc_loss(policy: ProbabilisticActor, batch: TensorDictBase) -> torch.Tensor:
     """Mean squared error between the policy's mean action and the expert's action.
 
     With a fixed std this is the Gaussian negative log-likelihood up to constants.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from infogail_trl.modules import make_policy
+        >>> policy = make_policy(observation_dim=4, action_dim=2, latent_dim=3)
+        >>> batch = TensorDict(observation=torch.zeros(8, 4), latent=torch.eye(3)[[0] * 8],
+        ...                    action=torch.full((8, 2), 0.5), batch_size=[8])
+        >>> loss = bc_loss(policy, batch)
+        >>> loss.shape, bool(loss > 0), "loc" in batch.keys()  # the batch is left as it was
+        (torch.Size([]), True, False)
     """
     expert_action = batch.get("action")
     td = batch.exclude("action", "loc", "scale", "action_log_prob").clone(False)

@@ -238,7 +238,6 @@ def _table2_section(
         read_scalar_curve,
         table2_markdown,
         table2_rows,
-        table2_targets,
     )
 
     plan = TASK_PLANS[task]
@@ -263,20 +262,46 @@ def _table2_section(
         table2_settings(first),
         "",
     ]
-    lines += ["### Targets (issue 10: the paper's ordering)", ""]
-    lines += ["| target | measured | met |", "|---|---|---|"]
-    lines += [f"| {t} | {m} | {'yes' if ok else 'no'} |" for t, m, ok in table2_targets(rows)]
-    lines += ["", "### Per run", ""]
+    lines += ["### Targets (issue 10: the paper's ordering)", "", *_targets_lines(rows), ""]
+    by_row_mean_action = {
+        row: [m["mean_action"] for m in found if "mean_action" in m]
+        for row, found in by_row.items()
+    }
+    complete = all(len(by_row_mean_action[row]) == len(by_row[row]) for row in plan.rows)
+    if complete and any(by_row_mean_action.values()):
+        rows_mean_action = table2_rows({**by_row_mean_action, "expert": expert})
+        lines += [
+            "### Table 2 with the policies' mean action",
+            "",
+            "The same runs and held-out scenarios, each policy driving its mean action instead "
+            "of a sample (`eval.mean_action_rollouts`: `metrics.json`'s `mean_action`); the "
+            "expert as above, with its own driving noise. The table above, with sampled "
+            "actions, is the one the targets are set on.",
+            "",
+            table2_markdown(rows_mean_action),
+            "",
+            "Targets on these numbers:",
+            "",
+            *_targets_lines(rows_mean_action),
+            "",
+        ]
+    with_mean_action = all("mean_action" in (r.metrics or {}) for r in runs)
+    extra = " mean action: distance | mean action: crash rate |" if with_mean_action else ""
+    lines += ["### Per run", ""]
     lines += [
-        "| row | seed | mean distance | median | std | crash rate | train wall time [s] |",
-        "|---|---|---|---|---|---|---|",
+        "| row | seed | mean distance | median | std | crash rate | train wall time [s] |" + extra,
+        "|---|---|---|---|---|---|---|" + "---|---|" * with_mean_action,
     ]
     for run in runs:
         m = run.metrics or {}
+        cells = ""
+        if with_mean_action:
+            a = m["mean_action"]
+            cells = f" {a['mean_distance']:.1f} | {a['crash_rate']:.2f} |"
         lines.append(
             f"| {LABELS[run.algo]} | {run.seed} | {m.get('mean_distance', 0.0):.1f} | "
             f"{m.get('median_distance', 0.0):.1f} | {m.get('std_distance', 0.0):.1f} | "
-            f"{m.get('crash_rate', 0.0):.2f} | {m.get('train_wall_time_s', 0.0):.0f} |"
+            f"{m.get('crash_rate', 0.0):.2f} | {m.get('train_wall_time_s', 0.0):.0f} |" + cells
         )
     curves = {}
     for row in plan.rows:
@@ -309,6 +334,17 @@ def _table2_section(
             "",
         ]
     return lines
+
+
+def _targets_lines(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Table 2's targets (:func:`~infogail_trl.evaluation.table2_targets`) as markdown rows."""
+    from infogail_trl.evaluation import table2_targets
+
+    return [
+        "| target | measured | met |",
+        "|---|---|---|",
+        *(f"| {t} | {m} | {'yes' if ok else 'no'} |" for t, m, ok in table2_targets(rows)),
+    ]
 
 
 SECTIONS = {"table1": _task_section, "table2": _table2_section}

@@ -274,7 +274,7 @@ def _settings_rows(cfg: DictConfig) -> list[tuple[str, str]]:
         ),
         ("iterations (InfoGAIL, GAIL)", str(cfg.trainer.iterations)),
         ("envs per iteration", str(cfg.env.n_envs)),
-        ("BC epochs", str(cfg.trainer.bc_epochs)),
+        ("BC", f"{cfg.trainer.bc_epochs} epochs of {cfg.trainer.bc_batch_size} pairs"),
         ("evaluation rollouts per code", str(cfg.eval.episodes_per_code)),
         ("device / threads", f"{cfg.get('device', 'auto')} / {cfg.get('threads', 1)}"),
     ]
@@ -407,11 +407,12 @@ def table2_settings(cfg: DictConfig) -> str:
         ("critic (\\WGAN, GAIL: the GAN objective)", f"{t.critic_loss}, lr {t.critic_lr}"),
         ("replay buffer (\\RB, GAIL: none)", f"{t.replay_buffer_size} frames"),
         ("critic steps per iteration", f"{t.critic_steps} (+{t.critic_warmup_steps} early)"),
-        ("BC epochs (every row's initialisation)", str(t.bc_epochs)),
+        ("BC (every row's initialisation)", f"{t.bc_epochs} epochs of {t.bc_batch_size} pairs"),
         (
             "evaluation",
             f"{cfg.eval.episodes_per_code} episodes per run, env seeds seed + "
-            f"{OmegaConf.select(cfg, 'eval.seed_offset', default=0)} + i (held out)",
+            f"{OmegaConf.select(cfg, 'eval.seed_offset', default=0)} + i (held out), sampled "
+            "actions",
         ),
         ("trunk (env.features)", _trunk_text(cfg)),
     ]

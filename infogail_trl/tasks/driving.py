@@ -184,6 +184,14 @@ def make_driving_env(
         batch_size: ``None``: one unbatched ``GymEnv``; ``n``: ``n`` envs in gymnasium's
             ``SyncVectorEnv`` through torchrl's ``GymWrapper`` (batch ``[n]``).
         device: where the env's tensors are.
+
+    Example:
+        >>> env = make_driving_env("pass", config={"observation": {"width": 64, "height": 32},
+        ...                                        "duration": 0.5}, seed=0, batch_size=2)
+        >>> td = env.rollout(3)
+        >>> td["pixels"].shape, td["pixels_small"].shape, td["aux"].shape
+        (torch.Size([2, 3, 3, 32, 64]), torch.Size([2, 3, 3, 50, 50]), torch.Size([2, 3, 6]))
+        >>> env.close()
     """
     if scenario not in GYM_IDS:
         raise ValueError(
@@ -513,7 +521,15 @@ class PassTask(DrivingTask):
 
 
 class TurnTask(DrivingTask):
-    """Take the curve in the inner (mode 0) or outer (mode 1) lane; config ``env=turn``."""
+    """Take the curve in the inner (mode 0) or outer (mode 1) lane; config ``env=turn``.
+
+    Example:
+        >>> from infogail_trl.tasks import load_task
+        >>> task = load_task({"task": "infogail_trl.tasks.driving:TurnTask", "n_envs": 1,
+        ...                   "horizon": 5, "frame": {"width": 64, "height": 32}})
+        >>> task.mode_names, task.horizon
+        (('inner', 'outer'), 5)
+    """
 
     scenario = "turn"
     mode_names = ("inner", "outer")
@@ -528,6 +544,13 @@ class TrafficTask(DrivingTask):
 
     One expert mode (``"drive"``); ``mean_distance`` (x travelled) and ``crash_rate`` are its
     metrics.
+
+    Example:
+        >>> from infogail_trl.tasks import load_task
+        >>> task = load_task({"task": "infogail_trl.tasks.driving:TrafficTask", "n_envs": 1,
+        ...                   "horizon": 5, "frame": {"width": 64, "height": 32}})
+        >>> task.mode_names, task.can_terminate, task.summary_metrics
+        (('drive',), True, ('crash_rate', 'mean_distance'))
     """
 
     scenario = "traffic"

@@ -6,14 +6,12 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from infogail_trl.cli.train import CONFIG_DIR
-from infogail_trl.experiment import build_networks
+from infogail_trl.experiment import build_networks, compose_config
 from infogail_trl.modules import (
     AdditiveCodeBody,
     AuxSubset,
@@ -50,8 +48,7 @@ MODEL_BEFORE = {
 
 
 def _compose(*overrides: str):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose("config", overrides=["experiment=circles", "data_root=.", *overrides])
+    return compose_config("experiment=circles", "data_root=.", *overrides)
 
 
 def _driving_task(feature_shape=FEATURES) -> SimpleNamespace:

@@ -9,7 +9,6 @@ from typing import Any
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -18,10 +17,10 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 
 from infogail_trl import load_run
 from infogail_trl.cli.evaluate import evaluate_run, metrics_table
-from infogail_trl.cli.train import CONFIG_DIR, run_training
+from infogail_trl.cli.train import run_training
 from infogail_trl.data import DemoWriter
 from infogail_trl.evaluation import code_mode_metrics, find_latent
-from infogail_trl.experiment import build_networks, trainer_config
+from infogail_trl.experiment import build_networks, compose_config, trainer_config
 from infogail_trl.tasks import Task, TaskInputs
 
 
@@ -130,8 +129,7 @@ OVERRIDES = [
 
 
 def toy_config(data_root: Path):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[f"data_root={data_root}", *OVERRIDES])
+    cfg = compose_config(f"data_root={data_root}", *OVERRIDES)
     cfg.env = OmegaConf.create(TOY_ENV)  # the task's one config file
     return cfg
 
@@ -158,6 +156,26 @@ def test_toy_task_trains_through_the_cli_code(toy_run):
     assert (toy_run.parent / "data" / "demos" / "line.mcap").is_file()
     assert torch.load(toy_run / "eval_trajectories.pt")["code_index"].tolist() == [0] * 3 + [1] * 3
     assert "line_infogail" in (toy_run / "report.md").read_text()
+
+
+def test_mean_action_rollouts_add_their_own_scores_and_keep_the_sampled_ones(toy_run):
+    from infogail_trl.experiment import evaluate_policy
+
+    stored = json.loads((toy_run / "metrics.json").read_text())
+    (toy_run / "metrics.json").write_text(json.dumps({**stored, "progress_stages": [0, 2]}))
+    sampled = evaluate_run(toy_run, episodes_per_code=2)
+    both = evaluate_run(toy_run, episodes_per_code=2, mean_action=True)
+    assert {k: v for k, v in both.items() if k != "mean_action"} == sampled
+    assert both["progress_stages"] == [0, 2]  # a training's key survives the re-evaluation
+    run = load_run(toy_run)
+    run.config.eval.episodes_per_code = 2
+    run.config.eval.deterministic = True
+    alone = evaluate_policy(run.config, policy=run.policy, posterior=None,
+                            expert=run.expert(), task=run.task)  # fmt: skip
+    assert both["mean_action"] == {k: v for k, v in alone.items() if not k.startswith("posterior")}
+    assert both["mean_action"]["deterministic"] is True and sampled["deterministic"] is False
+    assert json.loads((toy_run / "metrics.json").read_text())["mean_action"] == both["mean_action"]
+    assert "mean_action" not in evaluate_run(toy_run, episodes_per_code=2)  # never carried over
 
 
 def test_toy_networks_come_from_the_task_inputs(tmp_path):

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from test_driving_tasks import _env_config
@@ -19,7 +18,7 @@ from torchrl.envs.utils import check_env_specs
 import infogail_trl.cli.train as train_cli
 import infogail_trl.experiment as experiment
 from infogail_trl import load_run
-from infogail_trl.cli.train import CONFIG_DIR, run_training
+from infogail_trl.cli.train import run_training
 from infogail_trl.data import DemoWriter, load_demos
 from infogail_trl.data.feature_cache import feature_cache_key
 from infogail_trl.envs.driving import AUX_DIM, EGO_FIELDS
@@ -86,8 +85,7 @@ def _episodes(demos) -> set[int]:
 
 
 def test_no_share_holds_nothing_out():
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config")  # circles
+    cfg = experiment.compose_config()  # circles
     task = build_task(cfg)
     assert task.heldout_share == 0.0
     demos = TensorDict(
@@ -225,8 +223,7 @@ def test_demo_features_replace_the_pixels_and_are_cached(pass_demos):
 
 @pytest.mark.parametrize("name", ["pass", "turn"])
 def test_the_visual_presets_build(name):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[f"experiment={name}"])
+    cfg = experiment.compose_config(f"experiment={name}")
     task = build_task(cfg)
     assert task.heldout_share == 0.3 and task.inputs.observation_key == "features"
     nets = build_networks(cfg, task=task)
@@ -312,14 +309,11 @@ def test_a_resumed_driving_run_draws_the_scenarios_of_an_uninterrupted_one(
 
 
 def test_a_profile_cuts_one_task_only_through_its_budget_file():
-    """configs/budget/<profile>_<env>.yaml: cpu_traffic cuts traffic's envs and iterations,
-    cpu_turn raises turn's iterations; pass under the same profile keeps its own (no budget
-    file for it)."""
+    """configs/budget/<profile>_<env>.yaml: cpu_traffic cuts traffic's envs and iterations
+    (and keeps the experiment's BC), cpu_turn raises turn's iterations; pass under the same
+    profile keeps its own (no budget file for it)."""
 
-    def composed(*overrides):
-        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-            return compose("config", overrides=list(overrides))
-
+    composed = experiment.compose_config
     traffic, traffic_cpu = (
         composed("experiment=traffic"),
         composed("experiment=traffic", "profile=cpu"),
@@ -328,7 +322,12 @@ def test_a_profile_cuts_one_task_only_through_its_budget_file():
     assert (traffic_cpu.env.n_envs, traffic_cpu.trainer.iterations) == (4, 40)
     assert traffic_cpu.trainer.critic_steps == 5  # the cpu profile's cut, before the budget's
     assert traffic_cpu.trainer.posterior_steps == 0  # no code: nothing for Q to infer
+    # traffic's BC is the experiment's (the authors'), not the profile's cut, in every row
+    for row in ("traffic", "traffic_gail", "traffic_no_ra", "traffic_bc"):
+        bc = composed(f"experiment={row}", "profile=cpu").trainer
+        assert (bc.bc_epochs, bc.bc_batch_size) == (50, 500), row
     pass_cpu = composed("experiment=pass", "profile=cpu")
+    assert (pass_cpu.trainer.bc_epochs, pass_cpu.trainer.bc_batch_size) == (10, 256)
     assert (pass_cpu.env.n_envs, pass_cpu.trainer.iterations) == (10, 60)
     # cpu_turn: 120 iterations for every turn row; the quick profile has no turn budget file
     for row in ("turn", "turn_gail", "turn_bc"):
@@ -354,10 +353,9 @@ def test_wgan_gp_swaps_the_critic_of_the_wgan_rows_of_table_2_alone():
     are the default's, key for key (so their runs serve both tables)."""
 
     def composed(*overrides):
-        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-            return OmegaConf.to_container(
-                compose("config", overrides=[*overrides, "profile=cpu"]), resolve=False
-            )
+        return OmegaConf.to_container(
+            experiment.compose_config(*overrides, "profile=cpu"), resolve=False
+        )
 
     for row in ("traffic", "traffic_no_ra", "traffic_no_rb"):
         clip, gp = composed(f"experiment={row}"), composed(f"experiment={row}", "wgan=gp")

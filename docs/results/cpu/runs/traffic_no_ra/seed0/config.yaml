@@ -41,19 +41,19 @@ trainer:
   posterior_steps: 0
   posterior_batch_size: 256
   lambda_info: 0.0
-  lambda_env: 0.0
   critic_reward: wgan
   critic_reward_scale: 0.1
   critic_reward_offset: 2.0
   termination: survival_offset
   normalize_critic_reward: false
   entropy_coef: 0.0
-  bc_epochs: 10
+  bc_epochs: 50
   bc_lr: 0.001
-  bc_batch_size: 256
+  bc_batch_size: 500
   eval_every: 10
   checkpoint_every: 10
   progress_bar: false
+  lambda_env: 0.0
   policy_optimizer: trpo
   gamma: 0.95
   gae_lambda: 0.97
@@ -106,6 +106,10 @@ model:
   - 2
   - 2
   - 2
+  policy_aux_index: null
+  posterior_aux_index: null
+  posterior_action_index: null
+  critic_standardize_vectors: null
   log_std:
   - -2.8
   - -2.5

@@ -4,6 +4,8 @@
 # (pass, turn, traffic: `override /wgan: clip`); rows with a GAN critic set their own
 # trainer.critic_* after this, so `wgan=gp` on the command line changes the WGAN rows alone.
 trainer:
+  # a Wasserstein score is no logit: its reward is -D (check_reward_pair)
+  critic_reward: wgan
   critic_loss: wgan
   critic_lr: 5.0e-5
   critic_clip: 0.01

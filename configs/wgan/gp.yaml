@@ -4,5 +4,7 @@
 # works on circles (README, "Why the paper's WGAN critic with weight clipping fails on circles").
 # `wgan=gp` on the command line swaps it into a preset's WGAN rows; its GAN rows keep theirs.
 trainer:
+  # a Wasserstein score is no logit: its reward is -D (check_reward_pair)
+  critic_reward: wgan
   critic_loss: wgan_gp
   critic_lr: 1.0e-3

@@ -370,6 +370,12 @@ def test_wgan_gp_swaps_the_critic_of_the_wgan_rows_of_table_2_alone():
         assert composed(f"experiment={row}", "wgan=gp") == default
     for row in ("pass", "turn_gail"):  # the visual presets' WGAN critics too
         assert composed(f"experiment={row}", "wgan=gp")["trainer"]["critic_loss"] == "wgan_gp"
+    # on a GAN preset (circles) a wgan choice brings the Wasserstein reward -D with it: the
+    # GAN's log-odds reward of a Wasserstein score is refused (check_reward_pair)
+    for choice, loss in (("gp", "wgan_gp"), ("clip", "wgan")):
+        cfg = experiment.compose_config("experiment=circles", f"wgan={choice}")
+        config = experiment.trainer_config(cfg)
+        assert (config.critic_loss, config.critic_reward) == (loss, "wgan"), choice
 
 
 # ------------------------------------------------------------------ the ego sequence

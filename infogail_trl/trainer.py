@@ -90,7 +90,20 @@ TERMINATION_HELP = (
 
 @dataclass
 class TrainerConfig:
-    """Hyperparameters of :class:`InfoGAILTrainer` (defaults: the circles task)."""
+    """Hyperparameters of :class:`InfoGAILTrainer` (defaults: the circles task).
+
+    :func:`~infogail_trl.experiment.trainer_config` builds one from a composed config's
+    ``trainer`` section; an unknown option there is an error that names it.
+
+    Example:
+        >>> config = TrainerConfig(iterations=10, critic_loss="wgan")
+        >>> config.reward_convention(), config.replay_buffer
+        ('wgan', True)
+        >>> TrainerConfig(policy_optimizer="sgd").validate()
+        Traceback (most recent call last):
+        ...
+        ValueError: TrainerConfig: unknown policy_optimizer 'sgd'; expected one of ('trpo', 'ppo')
+    """
 
     seed: int = 0
     iterations: int = 100

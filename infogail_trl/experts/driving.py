@@ -446,6 +446,16 @@ def run_expert_episode(
     ``on_step(obs, action)``, if given, is called before each step with the observation the
     action was chosen from. Success: no crash, on the road for the whole horizon, and the
     episode followed the expert's mode.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> from infogail_trl.envs.driving import GYM_IDS
+        >>> env = gym.make(GYM_IDS["turn"], config={"observation": {"width": 16, "height": 16},
+        ...                                         "duration": 1.0})
+        >>> result = run_expert_episode(env, make_driving_expert("turn", mode=0, seed=0), seed=3)
+        >>> result.steps, result.seed, result.crashed, result.distance > 5
+        (10, 3, False, True)
+        >>> env.close()
     """
     obs, _ = env.reset(seed=None if seed is None else int(seed))
     params = expert.reset(env)

@@ -42,15 +42,17 @@ class Posterior(TensorDictModuleBase):
     :meth:`log_prob` scores the code in ``latent_key``; :meth:`predict` gives the most likely code
     index (discrete). :func:`make_posterior` builds one from the task's shapes.
 
-    Example:
+    Example (continuous codes; :func:`make_posterior` shows the discrete ones):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from infogail_trl.modules import make_posterior
-        >>> q = make_posterior(observation_dim=4, action_dim=2, latent_dim=3)
-        >>> td = TensorDict(observation=torch.zeros(5, 4), action=torch.zeros(5, 2),
-        ...                 batch_size=[5])
-        >>> q(td)["posterior_logits"].shape, q.predict(td).shape
-        (torch.Size([5, 3]), torch.Size([5]))
+        >>> q = make_posterior(observation_dim=4, action_dim=2, latent_dim=2, discrete=False)
+        >>> out = q(TensorDict(observation=torch.zeros(5, 4), action=torch.zeros(5, 2),
+        ...                    latent=torch.zeros(5, 2), batch_size=[5]))
+        >>> out["posterior_loc"].shape, bool((out["posterior_scale"] > 0).all())
+        (torch.Size([5, 2]), True)
+        >>> out["posterior_log_prob"].shape
+        torch.Size([5])
     """
 
     def __init__(

@@ -10,6 +10,6 @@ trainer:
   posterior_steps: 0
   # the experiment's BC (the authors' 50 epochs of 500 pairs), not the profile's cut to 10 of
   # 256: on traffic the cut BC is under-fitted, and every row starts from it (README, Table 2:
-  # measured on BC alone, then every row; the preset since 2026-12-25); it costs about 70 s more per run
+  # measured on BC alone, then every row; the preset since 2026-12-25); about 70 s more a run
   bc_epochs: 50
   bc_batch_size: 500

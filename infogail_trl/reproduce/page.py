@@ -263,12 +263,10 @@ def _table2_section(
         "",
     ]
     lines += ["### Targets (issue 10: the paper's ordering)", "", *_targets_lines(rows), ""]
-    by_row_mean_action = {
-        row: [m["mean_action"] for m in found if "mean_action" in m]
-        for row, found in by_row.items()
-    }
-    complete = all(len(by_row_mean_action[row]) == len(by_row[row]) for row in plan.rows)
-    if complete and any(by_row_mean_action.values()):
+    # every run also driven with its mean action (eval.mean_action_rollouts): a second table
+    with_mean_action = bool(runs) and all("mean_action" in (r.metrics or {}) for r in runs)
+    if with_mean_action:
+        by_row_mean_action = {row: [m["mean_action"] for m in ms] for row, ms in by_row.items()}
         rows_mean_action = table2_rows({**by_row_mean_action, "expert": expert})
         lines += [
             "### Table 2 with the policies' mean action",
@@ -285,7 +283,6 @@ def _table2_section(
             *_targets_lines(rows_mean_action),
             "",
         ]
-    with_mean_action = all("mean_action" in (r.metrics or {}) for r in runs)
     extra = " mean action: distance | mean action: crash rate |" if with_mean_action else ""
     lines += ["### Per run", ""]
     lines += [

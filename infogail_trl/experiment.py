@@ -535,16 +535,17 @@ def evaluate_policy(
         steps=task.horizon,
         seed=int(cfg.get("seed", 0)) + int(settings.get("seed_offset", 0)),
     )
-    metrics = evaluation.evaluate_codes(
-        posterior=posterior,
-        deterministic=deterministic,
-        return_rollout=return_trajectories,
-        **rollouts,
+
+    def scores(**options: Any) -> dict[str, Any]:
+        out = evaluation.evaluate_codes(**rollouts, **options)
+        out["eval_seed"] = out.pop("seed")  # the run's own seed is the training's
+        return out
+
+    metrics = scores(
+        posterior=posterior, deterministic=deterministic, return_rollout=return_trajectories
     )
-    metrics["eval_seed"] = metrics.pop("seed")
     if bool(settings.get("mean_action_rollouts", False)) and not deterministic:
-        again = evaluation.evaluate_codes(posterior=None, deterministic=True, **rollouts)
-        again["eval_seed"] = again.pop("seed")
+        again = scores(posterior=None, deterministic=True)
         metrics["mean_action"] = {
             k: v for k, v in again.items() if k not in evaluation.POSTERIOR_METRICS
         }
